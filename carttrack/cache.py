@@ -1,21 +1,56 @@
-"""On-disk cache and atomic writes.
+"""On-disk cache and atomic writes: the one safe writer every output and cache file uses.
 
 Every artifact is written to a temporary file in the destination folder and moved
-into place with ``os.replace``, so a crash never leaves a half-written file.
+into place with ``os.replace``, so a crash never leaves a half-written file. The
+writer
+
+* writes *through* a symlink (the link stays, its target gets the new content);
+* refuses a target that is not a regular file (a directory, FIFO, device, socket);
+* gives a new file the mode ``0666 & ~umask`` (like ``open``) and keeps the mode of a
+  file it replaces (``mkstemp`` alone would make every file 0600);
+* removes the temporary files of earlier writers of the same target that were killed
+  (SIGKILL) before they could clean up;
+* turns a file-system failure into one :class:`OutputError` naming the path.
+
+Cache entries written by :func:`atomic_save_npz` carry a sha256 of their arrays;
+:func:`load_npz` checks it and turns every kind of damage (truncation, flipped bytes,
+a bad CRC, a missing or wrong checksum) into :class:`CorruptCacheEntry`, a
+``ValueError``, so callers recompute instead of crashing.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
+import logging
 import os
+import re
+import stat
 import tempfile
+import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 from platformdirs import user_cache_dir
 
+from .errors import CarttrackError, DataError
+
+log = logging.getLogger(__name__)
+
 CACHE_ENV = "CARTTRACK_CACHE"
+CHECKSUM_KEY = "__sha256__"
+STALE_TMP_S = 3600.0   # a temporary file of a writer whose process is unknown counts as stale after this long
+
+
+class OutputError(CarttrackError):
+    """An output or cache path that cannot be written (names the path and why)."""
+
+
+class CorruptCacheEntry(ValueError):
+    """A cache entry that is damaged or does not hold what its name promises."""
 
 
 def default_cache_dir() -> Path:
@@ -24,19 +59,161 @@ def default_cache_dir() -> Path:
     return Path(env) if env else Path(user_cache_dir("carttrack"))
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+# --- paths: checks before the work starts ---------------------------------------------
+
+def _kind(st_mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(st_mode):
+            return name
+    return "not a regular file"
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_dir_creatable(folder: Path, what: str, target: Path) -> None:
+    """``folder`` exists as a writable directory or can be created as one."""
+    anc = _existing_ancestor(folder)
+    if not anc.is_dir():
+        raise OutputError(f"{target}: cannot write {what}: {anc} is a file, not a directory")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{target}: cannot write {what}: folder {anc} is not writable")
+
+
+def resolve_target(path: str | Path) -> Path:
+    """The file a write to ``path`` lands in: symlinks followed (also dangling ones)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
+def check_output_file(path: str | Path, what: str = "output") -> Path:
+    """Raise :class:`OutputError` unless a file can be (re)written at ``path``; returns the
+    resolved target. Cheap: call it before the work that produces the file."""
+    path = Path(path)
+    target = resolve_target(path)
+    try:
+        st = os.stat(target)
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write {what}: {e.strerror}") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise OutputError(f"{path}: cannot write {what}: it is {_kind(st.st_mode)}, not a regular file")
+    _check_dir_creatable(target.parent, what, path)
+    return target
+
+
+def check_output_dir(path: str | Path, what: str = "folder") -> Path:
+    """Raise :class:`OutputError` unless ``path`` is (or can be made) a writable directory."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: cannot use as {what}: it is a file, not a directory")
+    _check_dir_creatable(path, what, path)
+    return path
+
+
+def ensure_dir(path: str | Path, what: str = "folder") -> Path:
+    """``mkdir -p`` with a one-line :class:`OutputError` instead of a traceback."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputError(f"{path}: cannot create {what}: a file of that name is in the way") from None
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create {what}: {e.strerror or e}") from None
+    return path
+
+
+# --- the atomic writer -------------------------------------------------------------------
+
+def _umask() -> int:
+    try:  # Linux >= 4.7: read it without changing it (os.umask is process-global)
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+_TMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.[^.]+\.tmp$")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def clean_stale_tmp(target: Path) -> int:
+    """Remove temporary files that killed writers of ``target`` left behind: those of a
+    process that no longer exists, and any (older format, unknown writer) older than
+    ``STALE_TMP_S``. Returns how many were removed."""
+    removed = 0
+    prefix = f".{target.name}."
+    try:
+        entries = [e for e in os.scandir(target.parent) if e.name.startswith(prefix) and e.name.endswith(".tmp")]
+    except OSError:
+        return 0
+    now = time.time()
+    for e in entries:
+        m = _TMP_RE.match(e.name)
+        try:
+            if m and m.group("name") == target.name:
+                stale = int(m.group("pid")) != os.getpid() and not _pid_alive(int(m.group("pid")))
+            else:
+                stale = now - e.stat(follow_symlinks=False).st_mtime > STALE_TMP_S
+            if stale and e.is_file(follow_symlinks=False):
+                os.unlink(e.path)
+                removed += 1
+        except OSError:
+            continue
+    if removed:
+        log.info("removed %d stale temporary file(s) of %s", removed, target)
+    return removed
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see the module doc). Returns ``path``."""
+    path = Path(path)
+    target = check_output_file(path)
+    try:
+        old_mode = stat.S_IMODE(os.stat(target).st_mode)
+    except FileNotFoundError:
+        old_mode = None
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
+    ensure_dir(target.parent)
+    clean_stale_tmp(target)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp")
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
+            os.fchmod(f.fileno(), old_mode if old_mode is not None else 0o666 & ~_umask())
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
+        os.replace(tmp, target)
+    except BaseException as e:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            why = "no space left on the device" if e.errno == errno.ENOSPC else (e.strerror or str(e))
+            raise OutputError(f"{path}: cannot write: {why}") from None
         raise
     return path
 
@@ -45,15 +222,57 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
+# --- npz cache entries with a checksum -------------------------------------------------
+
+def arrays_sha256(arrays: dict) -> str:
+    """sha256 over the names, dtypes, shapes and bytes of arrays (sorted by name)."""
+    h = hashlib.sha256()
+    for k in sorted(a for a in arrays if a != CHECKSUM_KEY):
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"{k}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def atomic_save_npz(path: str | Path, **arrays) -> Path:
+    """Save arrays as a checksummed ``.npz`` atomically."""
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf, **arrays, **{CHECKSUM_KEY: np.array(arrays_sha256(arrays))})
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def load_npz(path: str | Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+def load_npz(path: str | Path, require_checksum: bool = False) -> dict[str, np.ndarray]:
+    """Arrays of a ``.npz`` written by :func:`atomic_save_npz`, checksum verified.
+
+    Raises :class:`CorruptCacheEntry` (a ``ValueError``) when the file is truncated,
+    has flipped bytes or a bad CRC, holds pickled objects, or fails its checksum;
+    ``FileNotFoundError`` when it is absent. Entries written before checksums existed
+    have none: accepted unless ``require_checksum`` (callers check their content)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+        raise CorruptCacheEntry(f"{path}: damaged cache entry ({type(e).__name__}: {e})") from None
+    digest = out.pop(CHECKSUM_KEY, None)
+    if digest is None:
+        if require_checksum:
+            raise CorruptCacheEntry(f"{path}: cache entry has no checksum")
+    elif str(digest) != arrays_sha256(out):
+        raise CorruptCacheEntry(f"{path}: cache entry fails its checksum")
+    return out
+
+
+_warned: set[str] = set()
+
+
+def warn_once(key: str, message: str, *args) -> None:
+    """``log.warning`` once per ``key`` per process (a damaged entry read by every fold)."""
+    if key not in _warned:
+        _warned.add(key)
+        log.warning(message, *args)
 
 
 def stable_hash(obj) -> str:
@@ -62,17 +281,25 @@ def stable_hash(obj) -> str:
     return hashlib.sha256(s.encode()).hexdigest()[:16]
 
 
+def _read_input(path, what: str = "file") -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise DataError(path, f"{what} is missing") from None
+    except OSError as e:
+        raise DataError(path, f"cannot read {what}: {e.strerror or e}") from None
+
+
 def hash_files(paths, names=None) -> str:
     """sha256 over the names and contents of files, in the given order."""
     h = hashlib.sha256()
     for i, p in enumerate(paths):
         h.update((names[i] if names is not None else Path(p).name).encode())
         h.update(b"\0")
-        with open(p, "rb") as f:
-            h.update(hashlib.sha256(f.read()).digest())
+        h.update(hashlib.sha256(_read_input(p)).digest())
     return h.hexdigest()[:16]
 
 
 def file_sha256(path: str | Path) -> str:
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()
+    return hashlib.sha256(_read_input(path)).hexdigest()

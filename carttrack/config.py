@@ -17,6 +17,7 @@ tracker: ``[pf]``, ``[smoother]``, ``[fixedlag]``, ``[ukf]``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import asdict, dataclass, field, fields
@@ -165,6 +166,27 @@ CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("fixedlag", "method"): ("incremental", "batch")}
 
 
+NUMERIC_LIMIT = 1e6  # every int and float key lies in [-NUMERIC_LIMIT, NUMERIC_LIMIT] unless its field says otherwise
+
+
+def numeric_range(f: dataclasses.Field) -> tuple[float, float]:
+    """The finite range of a numeric config key: ``field(metadata={"range": (lo, hi)})``
+    when the field declares one, else the rule for every int and float key,
+    ``[-NUMERIC_LIMIT, NUMERIC_LIMIT]`` (so keys added later are bounded too; the
+    key-specific rules in :func:`_validate` come on top)."""
+    lo, hi = f.metadata.get("range", (-NUMERIC_LIMIT, NUMERIC_LIMIT))
+    return float(lo), float(hi)
+
+
+def _check_range(path, key: str, f: dataclasses.Field, value) -> None:
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{path}: key {key!r} must be a finite number, got {value}")
+    lo, hi = numeric_range(f)
+    if not lo <= value <= hi:
+        shown = f"{value:.6g}" if isinstance(value, float) else (str(value) if abs(value) < 10 ** 15 else f"{value:.3g}")
+        raise ConfigError(f"{path}: key {key!r} must lie in [{lo:g}, {hi:g}], got {shown}")
+
+
 def _check_value(path, key: str, tp, value):
     if tp is bool:
         ok = isinstance(value, bool)
@@ -199,6 +221,8 @@ def _build(cls, data: dict, path, prefix: str = ""):
             kwargs[key] = _build(tp, value, path, prefix=f"{full}.")
         else:
             value = _check_value(path, full, tp, value)
+            if tp in (int, float):
+                _check_range(path, full, known[key], value)
             section = prefix[:-1].split(".")[-1] if prefix else ""
             choices = CHOICES.get((section, key))
             if choices and value not in choices:
@@ -309,7 +333,7 @@ def load_config(tracker: str, path: str | Path | None = None):
         return parse_config(tracker, {}, "<defaults>")
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file does not exist") from None
     except (OSError, UnicodeDecodeError) as e:

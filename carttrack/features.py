@@ -19,7 +19,7 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
-from .cache import atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash
+from .cache import CorruptCacheEntry, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash, warn_once
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -51,6 +51,7 @@ class EfficientNetLite0:
     """EfficientNet-Lite0 (ImageNet) global descriptor, 1280-D, L2-normalised."""
 
     name = "effnet-lite0"
+    dim = 1280  # descriptor width (FeatureStore checks cache entries against it)
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
 
@@ -137,17 +138,34 @@ class FeatureStore:
         key = hash_files(image_paths, names)
         path = self.folder() / f"{key}.npz"
         if path.is_file():
-            try:
-                z = load_npz(path)
-                if list(z["names"]) == names:
-                    log.info("features from cache %s", path)
-                    return z["features"]
-            except (OSError, ValueError, KeyError):
-                log.warning("unreadable cache entry %s: recomputing", path)
+            feats = self._load_entry(path, names)
+            if feats is not None:
+                log.info("features from cache %s", path)
+                return feats
         feats = self.extractor.extract(list(image_paths), names, progress=self.progress)
         atomic_save_npz(path, names=np.array(names), features=feats)
         log.info("features written to %s", path)
         return feats
+
+    def _load_entry(self, path: Path, names: list[str]) -> np.ndarray | None:
+        """The features of a cache entry if it holds exactly what was asked for (checksum,
+        the requested names in order, one finite row per name, the extractor's width
+        when it declares ``dim``); else None, with one warning per entry."""
+        try:
+            z = load_npz(path)
+            feats = z["features"]
+            if [str(n) for n in z["names"]] != names:
+                raise CorruptCacheEntry("its frame names differ from the request")
+            dim = getattr(self.extractor, "dim", None)
+            if feats.ndim != 2 or feats.shape[0] != len(names) or (dim is not None and feats.shape[1] != dim):
+                raise CorruptCacheEntry(f"features of shape {feats.shape} for {len(names)} frames"
+                                        + (f" of width {dim}" if dim is not None else ""))
+            if not np.issubdtype(feats.dtype, np.floating) or not np.isfinite(feats).all():
+                raise CorruptCacheEntry("features are not finite numbers")
+            return feats
+        except (CorruptCacheEntry, KeyError, OSError) as e:
+            warn_once(str(path), "damaged cache entry %s (%s): recomputing it", path, e)
+            return None
 
     def video_features(self, video) -> np.ndarray:
         return self.features(video.image_paths, video.names)
