@@ -45,8 +45,9 @@ CHECKSUM_KEY = "__sha256__"
 STALE_TMP_S = 3600.0   # a temporary file of a writer whose process is unknown counts as stale after this long
 
 
-class OutputError(CarttrackError):
-    """An output or cache path that cannot be written (names the path and why)."""
+class OutputError(CarttrackError, OSError):
+    """An output or cache path that cannot be written (names the path and why); an
+    ``OSError`` too, for callers that catch those."""
 
 
 class CorruptCacheEntry(ValueError):

@@ -8,11 +8,15 @@ is set by its first row and every row must follow it):
   optional integer zone c;
 * 6-DOF:     ``NAME, x, y, z, qw, qx, qy, qz`` - camera position and orientation
   (unit quaternion, camera-to-world, optical axis = camera +z). Reduced to 3-DOF as
-  in the paper (section III-A): PCA of the list's camera positions, position = the
+  in the paper (section III-A): PCA of the camera positions of every 6-DOF list of the
+  dataset together (one basis, so all poses share one floor frame), position = the
   first two principal components, heading = the optical axis projected on that plane.
+  A dataset cannot mix 6-DOF and 3-DOF lists (their frames differ).
 
 Frame names: ``4L012340.jpg`` is video 4, left camera, frame 12340 of a 60 Hz clock;
 a name with no video prefix (``018020.jpg``) is video 0. ``t = frame / 60`` seconds.
+Frame numbers lie in 0..FRAME_MAX, video numbers in 0..VIDEO_MAX, coordinates within
+COORD_LIMIT_M; a UTF-8 byte-order mark at the start of a list is ignored.
 Frames of a video are sorted by time; gaps are kept as they are.
 
 Nothing here writes into the dataset folder.
@@ -22,6 +26,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,10 +54,34 @@ class FrameName:
         return self.frame / FRAME_RATE_HZ
 
 
-def parse_name(name: str) -> FrameName | None:
+FRAME_MAX = 10 ** 9 - 1   # frame numbers 0..FRAME_MAX (193 days at 60 Hz)
+VIDEO_MAX = 9999
+COORD_LIMIT_M = 1e6       # |x|, |y|, |z| of a pose: a store is far smaller than 1000 km
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` is not an EgoCart frame name (None when it is one)."""
     m = NAME_RE.match(name)
     if not m:
+        return (f"bad frame name {_short(name)}: expected [VIDEO(L|R)]FRAME.jpg, e.g. 4L012340.jpg or "
+                "018020.jpg")
+    if int(m.group(3)) > FRAME_MAX:
+        return f"frame number of {_short(name)} is out of range (0..{FRAME_MAX})"
+    if m.group(1) is not None and int(m.group(1)) > VIDEO_MAX:
+        return f"video number of {_short(name)} is out of range (0..{VIDEO_MAX})"
+    return None
+
+
+def _short(s: str, n: int = 60) -> str:
+    return repr(s if len(s) <= n else s[:n] + "...")
+
+
+def parse_name(name: str) -> FrameName | None:
+    """The video and frame of an EgoCart frame name; None when it is not one (see
+    :func:`name_problem` for why)."""
+    if name_problem(name) is not None:
         return None
+    m = NAME_RE.match(name)
     video = int(m.group(1)) if m.group(1) is not None else 0
     return FrameName(name, video, int(m.group(3)))
 
@@ -116,10 +145,10 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
     kind = None
     rows: list[_Row] = []
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a UTF-8 BOM is not part of the first name
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(path, f"cannot read list: {e}") from None
-    for lineno, fields in enumerate(csv.reader(text.splitlines()), start=1):
+    for lineno, fields in csv_rows(path, text.splitlines()):
         fields = [f.strip() for f in fields]
         if not fields or all(f == "" for f in fields):
             continue
@@ -134,9 +163,9 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
             raise DataError(path, f"malformed row: {n} fields, but the list's first row makes it a "
                             f"{kind} list", line=lineno)
         name = fields[0]
-        if parse_name(name) is None:
-            raise DataError(path, f"bad frame name {name!r}: expected [VIDEO(L|R)]FRAME.jpg, "
-                            "e.g. 4L012340.jpg or 018020.jpg", line=lineno)
+        problem = name_problem(name)
+        if problem is not None:
+            raise DataError(path, problem, line=lineno)
         if kind == "blind":
             rows.append(_Row(name, lineno, path, None))
             continue
@@ -148,11 +177,15 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
                             line=lineno) from None
         if not all(math.isfinite(x) for x in vals):
             raise DataError(path, "malformed row: NaN or infinite value", line=lineno)
+        npos = 2 if kind == "3dof" else 3
+        if any(abs(x) > COORD_LIMIT_M for x in vals[:npos]):
+            raise DataError(path, f"position out of range: |coordinate| must be at most {COORD_LIMIT_M:g} m",
+                            line=lineno)
         zone = None
         if kind == "3dof":
             norm = math.hypot(vals[2], vals[3])
             if abs(norm - 1.0) > UNIT_TOL:
-                raise DataError(path, f"heading vector (u, v) has length {norm:.3f}; it must be a "
+                raise DataError(path, f"heading vector (u, v) has length {norm:.4g}; it must be a "
                                 f"unit vector (within {UNIT_TOL})", line=lineno)
             if n == 6:
                 try:
@@ -163,10 +196,24 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
         else:
             norm = math.sqrt(sum(q * q for q in vals[3:7]))
             if abs(norm - 1.0) > UNIT_TOL:
-                raise DataError(path, f"quaternion has norm {norm:.3f}; it must be a unit "
+                raise DataError(path, f"quaternion has norm {norm:.4g}; it must be a unit "
                                 f"quaternion (within {UNIT_TOL})", line=lineno)
         rows.append(_Row(name, lineno, path, vals, zone))
     return kind or "blind", rows
+
+
+def csv_rows(path: Path, lines):
+    """``(line number, fields)`` of CSV lines; a csv module error (e.g. a field over its
+    size limit) becomes a :class:`DataError` naming the file and the line."""
+    reader = csv.reader(lines)
+    while True:
+        try:
+            fields = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as e:
+            raise DataError(path, f"malformed CSV: {e}", line=reader.line_num) from None
+        yield reader.line_num, fields
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -203,6 +250,36 @@ def reduce_6dof(pos_xyz: np.ndarray, quat_wxyz: np.ndarray) -> tuple[np.ndarray,
     return pos2, heading, basis
 
 
+def _reduce_poses(lists_read) -> list[tuple[np.ndarray | None, np.ndarray | None]]:
+    """(pos_m, heading_rad) of every list. All 6-DOF lists of a dataset are reduced with
+    one PCA basis (fitted on their camera positions together), so their poses share one
+    floor frame; a 3-DOF list's frame is its own, so 3-DOF and 6-DOF lists cannot be mixed."""
+    by_kind = {}
+    for lp, kind, _ in lists_read:
+        by_kind.setdefault(kind, lp)
+    if "3dof" in by_kind and "6dof" in by_kind:
+        raise DataError(by_kind["6dof"], f"a 6-DOF list in a dataset with a 3-DOF list ({by_kind['3dof']}): the "
+                        "PCA-reduced poses would not be in the 3-DOF list's frame; give one kind of labelled list")
+    out: list[tuple[np.ndarray | None, np.ndarray | None]] = []
+    six = [np.array([r.values for r in rows], float).reshape(-1, 7) for _, kind, rows in lists_read if kind == "6dof"]
+    if six:
+        allv = np.concatenate(six)
+        if len(allv) < 3:
+            raise DataError(by_kind["6dof"], "6-DOF lists need at least 3 rows for the PCA reduction")
+        pos6, head6, _ = reduce_6dof(allv[:, :3], allv[:, 3:7])
+    at = 0
+    for _, kind, rows in lists_read:
+        if kind == "3dof":
+            v = np.array([r.values for r in rows], float).reshape(-1, 4)
+            out.append((v[:, :2], heading_from_uv(v[:, 2], v[:, 3])))
+        elif kind == "6dof":
+            out.append((pos6[at:at + len(rows)], head6[at:at + len(rows)]))
+            at += len(rows)
+        else:
+            out.append((None, None))
+    return out
+
+
 def find_lists(root: Path) -> list[Path]:
     return sorted(p for p in root.glob("*.csv") if p.is_file())
 
@@ -220,6 +297,7 @@ def load_dataset(root: str | Path, lists: list[str | Path] | None = None, check_
         raise DataError(root, "no list CSV (e.g. training_list.csv) in the dataset folder")
     seen: dict[str, _Row] = {}
     per_video: dict[int, list[tuple[FrameName, _Row, np.ndarray | None, float | None]]] = {}
+    lists_read = []
     for lp in list_paths:
         kind, rows = _read_list(lp)
         log.info("%s: %d %s rows", lp, len(rows), kind)
@@ -229,15 +307,9 @@ def load_dataset(root: str | Path, lists: list[str | Path] | None = None, check_
                 raise DataError(lp, f"duplicate frame name {r.name!r} (first at {o.path}:{o.line})",
                                 line=r.line)
             seen[r.name] = r
-        pos = head = None
-        if kind == "3dof":
-            v = np.array([r.values for r in rows], float).reshape(-1, 4)
-            pos, head = v[:, :2], heading_from_uv(v[:, 2], v[:, 3])
-        elif kind == "6dof":
-            v = np.array([r.values for r in rows], float).reshape(-1, 7)
-            if len(v) < 3:
-                raise DataError(lp, "a 6-DOF list needs at least 3 rows for the PCA reduction")
-            pos, head, _ = reduce_6dof(v[:, :3], v[:, 3:7])
+        lists_read.append((lp, kind, rows))
+    poses = _reduce_poses(lists_read)
+    for (lp, kind, rows), (pos, head) in zip(lists_read, poses):
         for i, r in enumerate(rows):
             fn = parse_name(r.name)
             per_video.setdefault(fn.video, []).append(
@@ -262,6 +334,9 @@ def load_dataset(root: str | Path, lists: list[str | Path] | None = None, check_
             for it, p in zip(items, paths):
                 if not p.is_file():
                     raise DataError(it[1].path, f"image {p} is missing", line=it[1].line, frame=it[0].name)
+                if not os.access(p, os.R_OK):
+                    raise DataError(it[1].path, f"image {p} is not readable (permission denied)", line=it[1].line,
+                                    frame=it[0].name)
         v = Video(vid, [it[0].name for it in items], frames, paths,
                   sources=sorted({str(it[1].path) for it in items}))
         if all(labelled):

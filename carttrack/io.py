@@ -14,7 +14,16 @@ Prediction file (what ``carttrack smooth`` reads, from any localizer): a header 
 (higher = better), the covariance columns above, and ``rank`` (0 = best) for several
 candidates per frame (rows of one frame are contiguous, ranks 0..K-1 in order). Times
 must increase strictly from frame to frame. When only ``name`` is given the time is
-taken from the EgoCart name (frame / 60 s).
+taken from the EgoCart name (frame / 60 s); when both are given they must agree (within
+NAME_T_TOL_S). Every row of one frame has the same ``t``. The covariance columns come as
+``cov_xx, cov_xy, cov_yy`` together (``sigma_heading_rad`` optional, only with them).
+Ranges: ``|t| <= T_LIMIT_S``, ``|x|, |y| <= COORD_LIMIT_M``, ``|score| <= SCORE_LIMIT``.
+A UTF-8 byte-order mark before the header is ignored. Every rule broken is a
+:class:`~carttrack.errors.DataError` naming the file and the line.
+
+Round trip: every file :func:`write_trajectory` writes reads back with
+:func:`read_trajectory` (``t`` exactly; positions to 1e-6 m; covariances exactly, after
+lifting a singular one to positive definite; empty covariance fields mean unknown).
 """
 from __future__ import annotations
 
@@ -27,57 +36,109 @@ import numpy as np
 
 from .angles import wrap_rad
 from .cache import atomic_write_text
-from .data import parse_name
+from .data import COORD_LIMIT_M, name_problem, parse_name
 from .errors import DataError
 from .measurement import Measurements, Trajectory
 
 TRAJ_COLUMNS = ["name", "t", "x", "y", "u", "v", "theta"]
 COV_COLUMNS = ["cov_xx", "cov_xy", "cov_yy", "sigma_heading_rad"]
+POS_COV_COLUMNS = COV_COLUMNS[:3]
 UNIT_TOL = 0.05
+T_LIMIT_S = 1e10            # |t| at most this (unix times fit; 1e300 does not)
+SCORE_LIMIT = 1e6           # |score|
+VAR_LIMIT = COORD_LIMIT_M ** 2
+NAME_T_TOL_S = 1e-3         # an EgoCart name's time (frame / 60) and the t column may differ by this much
+COV_FLOOR_ABS = 1e-12       # written covariances: eigenvalues lifted to at least this (m^2, rad^2) ...
+COV_FLOOR_REL = 1e-9        # ... and this fraction of the largest, so the file reads back positive definite
+
+
+def _num(x: float) -> str:
+    """Shortest text that reads back as exactly ``x``."""
+    return repr(float(x))
 
 
 def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str, np.ndarray] | None = None) -> Path:
-    """Write a trajectory CSV atomically (see the module doc for the format)."""
+    """Write a trajectory CSV atomically (see the module doc for the format).
+
+    Everything written reads back with :func:`read_trajectory`: ``t`` and the
+    covariance are written exactly; a singular or slightly indefinite covariance is
+    lifted to the smallest positive definite one (eigenvalues at least
+    ``COV_FLOOR_ABS`` and ``COV_FLOOR_REL`` of the largest); a frame whose covariance
+    is not finite gets empty covariance fields (unknown)."""
+    from .trackers.common import ensure_psd
     extra_columns = extra_columns or {}
     cols = TRAJ_COLUMNS + (COV_COLUMNS if traj.cov is not None else []) + list(extra_columns)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     u, v = np.cos(traj.heading_rad), np.sin(traj.heading_rad)
+    cov = None
+    if traj.cov is not None:
+        cov = np.asarray(traj.cov, float)
+        ok = np.isfinite(cov).all(axis=(1, 2))
+        cov = cov.copy()
+        if ok.any():
+            cov[ok] = ensure_psd(cov[ok], COV_FLOOR_ABS, rel=COV_FLOOR_REL)
     for i, name in enumerate(traj.names):
-        row = [name, f"{traj.t_s[i]:.4f}", f"{traj.pos_m[i, 0]:.6f}", f"{traj.pos_m[i, 1]:.6f}",
+        row = [name, _num(traj.t_s[i]), f"{traj.pos_m[i, 0]:.6f}", f"{traj.pos_m[i, 1]:.6f}",
                f"{u[i]:.6f}", f"{v[i]:.6f}", f"{traj.heading_rad[i]:.6f}"]
-        if traj.cov is not None:
-            c = traj.cov[i]
-            row += [f"{c[0, 0]:.6g}", f"{c[0, 1]:.6g}", f"{c[1, 1]:.6g}", f"{math.sqrt(max(c[2, 2], 0.0)):.6g}"]
+        if cov is not None:
+            c = cov[i]
+            row += ([_num(c[0, 0]), _num(c[0, 1]), _num(c[1, 1]), _num(math.sqrt(c[2, 2]))]
+                    if ok[i] else ["", "", "", ""])
         row += [f"{extra_columns[k][i]}" for k in extra_columns]
         w.writerow(row)
     return atomic_write_text(path, buf.getvalue())
 
 
-def _float(path, lineno, row, col) -> float:
+def _float(path, lineno, row, col, limit: float) -> float:
     s = row.get(col)
     if s is None or s.strip() == "":
         raise DataError(path, f"column {col!r} is empty", line=lineno)
     try:
         x = float(s)
     except ValueError:
-        raise DataError(path, f"column {col!r} is not a number: {s!r}", line=lineno) from None
+        raise DataError(path, f"column {col!r} is not a number: {s[:40]!r}", line=lineno) from None
     if not math.isfinite(x):
         raise DataError(path, f"column {col!r} is NaN or infinite", line=lineno)
+    if abs(x) > limit:
+        raise DataError(path, f"column {col!r} is out of range: {x:.4g} (|{col}| at most {limit:g})", line=lineno)
     return x
 
 
-def read_predictions(path: str | Path, source: str | None = None) -> Measurements:
-    """Read a prediction (or trajectory) CSV into :class:`Measurements`."""
+def _rows(path: Path, text: str):
+    """(line number, dict) of the data rows and the header; csv errors as DataError."""
+    reader = csv.DictReader(io.StringIO(text))
+    try:
+        fieldnames = reader.fieldnames
+    except csv.Error as e:
+        raise DataError(path, f"malformed CSV: {e}", line=1) from None
+    cols = [c.strip() for c in (fieldnames or [])]
+    reader.fieldnames = cols
+
+    def gen():
+        while True:
+            try:
+                row = next(reader)
+            except StopIteration:
+                return
+            except csv.Error as e:
+                raise DataError(path, f"malformed CSV: {e}", line=reader.line_num) from None
+            yield reader.line_num, row
+    return cols, gen()
+
+
+def read_predictions(path: str | Path, source: str | None = None, allow_unknown_cov: bool = False) -> Measurements:
+    """Read a prediction (or trajectory) CSV into :class:`Measurements`.
+
+    ``allow_unknown_cov``: rows whose covariance fields are all empty (a frame written
+    with unknown covariance) get a NaN covariance instead of an error."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a UTF-8 BOM is not part of the first column's name
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(path, f"cannot read file: {e}") from None
-    reader = csv.DictReader(io.StringIO(text))
-    cols = [c.strip() for c in (reader.fieldnames or [])]
-    reader.fieldnames = cols
+    cols, rows = _rows(path, text)
     if not cols:
         raise DataError(path, "empty file: expected a header row", line=1)
     have = set(cols)
@@ -90,52 +151,68 @@ def read_predictions(path: str | Path, source: str | None = None) -> Measurement
     if not ({"u", "v"} <= have or "theta" in have):
         missing.append("u,v or theta")
     if missing:
-        raise DataError(path, f"missing column(s): {', '.join(missing)} (header: {','.join(cols)})", line=1)
-    has_cov = {"cov_xx", "cov_xy", "cov_yy"} <= have
+        raise DataError(path, f"missing column(s): {', '.join(missing)} (header: {','.join(cols)[:200]})", line=1)
+    if ("u" in have) != ("v" in have):
+        raise DataError(path, "header names one of u, v without the other", line=1)
+    cov_have = [c for c in COV_COLUMNS if c in have]
+    has_cov = set(POS_COV_COLUMNS) <= have
+    if cov_have and not has_cov:
+        raise DataError(path, f"header names {', '.join(cov_have)} without "
+                        f"{', '.join(c for c in POS_COV_COLUMNS if c not in have)}: the position covariance "
+                        "needs cov_xx, cov_xy and cov_yy", line=1)
     has_rank = "rank" in have
     frames: list[dict] = []
-    for lineno, row in enumerate(reader, start=2):
+    for lineno, row in rows:
         if None in row:
             raise DataError(path, "row has more fields than the header", line=lineno)
         if any(v is None for v in row.values()):
             raise DataError(path, "row has fewer fields than the header", line=lineno)
         name = row["name"].strip() if "name" in have else None
+        fn = parse_name(name) if name is not None else None
         if "t" in have:
-            t = _float(path, lineno, row, "t")
+            t = _float(path, lineno, row, "t", T_LIMIT_S)
+            if fn is not None and abs(fn.t_s - t) > NAME_T_TOL_S:
+                raise DataError(path, f"frame name {name!r} means t={fn.t_s:.6g} s (frame {fn.frame} / 60 Hz) but "
+                                f"column t says {t:.6g} s", line=lineno)
         else:
-            fn = parse_name(name)
             if fn is None:
-                raise DataError(path, f"no t column and {name!r} is not an EgoCart frame name "
-                                "to take the time from", line=lineno)
+                why = name_problem(name)
+                raise DataError(path, f"no t column and {name[:60]!r} is not an EgoCart frame name to take the time "
+                                f"from ({why})", line=lineno)
             t = fn.t_s
-        x, y = _float(path, lineno, row, "x"), _float(path, lineno, row, "y")
+        x = _float(path, lineno, row, "x", COORD_LIMIT_M)
+        y = _float(path, lineno, row, "y", COORD_LIMIT_M)
         if {"u", "v"} <= have:
-            u, v = _float(path, lineno, row, "u"), _float(path, lineno, row, "v")
+            u, v = _float(path, lineno, row, "u", 2.0), _float(path, lineno, row, "v", 2.0)
             n = math.hypot(u, v)
             if abs(n - 1.0) > UNIT_TOL:
-                raise DataError(path, f"heading (u, v) has length {n:.3f}; it must be a unit vector", line=lineno)
+                raise DataError(path, f"heading (u, v) has length {n:.4g}; it must be a unit vector", line=lineno)
             h = math.atan2(v, u)
             if "theta" in have:
-                th = _float(path, lineno, row, "theta")
+                th = _float(path, lineno, row, "theta", COORD_LIMIT_M)
                 if abs(wrap_rad(th - h)) > 0.01:
                     raise DataError(path, "theta disagrees with atan2(v, u)", line=lineno)
         else:
-            h = _float(path, lineno, row, "theta")
-        score = _float(path, lineno, row, "score") if "score" in have else 0.0
+            h = _float(path, lineno, row, "theta", COORD_LIMIT_M)
+        score = _float(path, lineno, row, "score", SCORE_LIMIT) if "score" in have else 0.0
         cov = None
         if has_cov:
-            cxx, cxy, cyy = (_float(path, lineno, row, c) for c in ("cov_xx", "cov_xy", "cov_yy"))
-            if cxx <= 0 or cyy <= 0 or cxx * cyy - cxy * cxy <= 0:
-                raise DataError(path, "position covariance is not positive definite", line=lineno)
-            sh = _float(path, lineno, row, "sigma_heading_rad") if "sigma_heading_rad" in have else math.pi
-            if sh <= 0:
-                raise DataError(path, "sigma_heading_rad must be positive", line=lineno)
-            cov = np.array([[cxx, cxy, 0.0], [cxy, cyy, 0.0], [0.0, 0.0, sh * sh]])
+            if allow_unknown_cov and all(row[c].strip() == "" for c in cov_have):
+                cov = np.full((3, 3), np.nan)
+            else:
+                cxx, cxy, cyy = (_float(path, lineno, row, c, VAR_LIMIT) for c in POS_COV_COLUMNS)
+                if cxx <= 0 or cyy <= 0 or cxx * cyy - cxy * cxy <= 0:
+                    raise DataError(path, "position covariance is not positive definite", line=lineno)
+                sh = (_float(path, lineno, row, "sigma_heading_rad", COORD_LIMIT_M)
+                      if "sigma_heading_rad" in have else math.pi)
+                if sh <= 0:
+                    raise DataError(path, "sigma_heading_rad must be positive", line=lineno)
+                cov = np.array([[cxx, cxy, 0.0], [cxy, cyy, 0.0], [0.0, 0.0, sh * sh]])
         rank = 0
         if has_rank:
-            r = _float(path, lineno, row, "rank")
+            r = _float(path, lineno, row, "rank", 1e6)
             if r != int(r) or r < 0:
-                raise DataError(path, f"rank must be a non-negative integer, got {row['rank']!r}", line=lineno)
+                raise DataError(path, f"rank must be a non-negative integer, got {row['rank'][:20]!r}", line=lineno)
             rank = int(r)
         key = name if name is not None else row["t"].strip()
         cand = (x, y, h, score, cov)
@@ -144,14 +221,17 @@ def read_predictions(path: str | Path, source: str | None = None) -> Measurement
                 raise DataError(path, f"duplicate frame {key!r}", line=lineno)
             if frames and t <= frames[-1]["t"]:
                 what = "duplicate" if t == frames[-1]["t"] else "unsorted"
-                raise DataError(path, f"{what} time t={t:g}: times must increase from frame to frame "
-                                f"(previous frame t={frames[-1]['t']:g})", line=lineno)
+                raise DataError(path, f"{what} time t={t:.10g}: times must increase from frame to frame "
+                                f"(previous frame t={frames[-1]['t']:.10g})", line=lineno)
             frames.append({"key": key, "name": name, "t": t, "cands": [cand], "line": lineno})
         else:
             if not frames or frames[-1]["key"] != key:
                 raise DataError(path, f"rank {rank} row for frame {key!r} does not follow its rank 0 row", line=lineno)
             if rank != len(frames[-1]["cands"]):
                 raise DataError(path, f"rank {rank} out of order: expected {len(frames[-1]['cands'])}", line=lineno)
+            if t != frames[-1]["t"]:
+                raise DataError(path, f"rank {rank} row has t={t:.10g} but its rank 0 row has "
+                                f"t={frames[-1]['t']:.10g}", line=lineno)
             frames[-1]["cands"].append(cand)
     if not frames:
         raise DataError(path, "no data rows")
@@ -183,7 +263,7 @@ def read_predictions(path: str | Path, source: str | None = None) -> Measurement
 
 def read_trajectory(path: str | Path) -> Trajectory:
     """Read a trajectory CSV (one row per frame) as written by :func:`write_trajectory`."""
-    m = read_predictions(path)
+    m = read_predictions(path, allow_unknown_cov=True)
     if m.k != 1:
         raise DataError(path, f"a trajectory has one row per frame; this file has up to {m.k} ranks")
     return m.best()

@@ -71,7 +71,22 @@ def frame_dt(t_s: np.ndarray) -> np.ndarray:
     return dt
 
 
-def ensure_psd(cov: np.ndarray, eps: float = 1e-9) -> np.ndarray:
-    """Symmetrise (..., 3, 3) covariances and lift tiny/negative eigenvalues."""
-    c = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    return c + np.eye(c.shape[-1]) * eps
+def ensure_psd(cov: np.ndarray, eps: float = 1e-9, rel: float = 0.0) -> np.ndarray:
+    """Symmetrise (..., n, n) covariances and lift their eigenvalues to at least
+    ``max(eps, rel * largest eigenvalue)`` (negative and tiny ones alike), leaving
+    larger eigenvalues and the eigenvectors as they are. A matrix with a non-finite
+    entry is returned symmetrised but otherwise unchanged."""
+    c = 0.5 * (np.asarray(cov, float) + np.swapaxes(cov, -1, -2))
+    flat = c.reshape(-1, c.shape[-2], c.shape[-1])
+    ok = np.isfinite(flat).all(axis=(1, 2))
+    out = flat.copy()
+    if ok.any():
+        w, v = np.linalg.eigh(flat[ok])
+        floor = np.maximum(eps, rel * w.max(axis=-1, keepdims=True))
+        if (w < floor).any():
+            lifted = np.einsum("nij,nj,nkj->nik", v, np.maximum(w, floor), v)
+            need = (w < floor).any(axis=-1)
+            sub = out[ok]
+            sub[need] = 0.5 * (lifted[need] + np.swapaxes(lifted[need], -1, -2))
+            out[ok] = sub
+    return out.reshape(c.shape)
