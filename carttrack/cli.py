@@ -130,20 +130,61 @@ def _split(s: str, allowed, what: str) -> list[str]:
     return items
 
 
+def _check_tracker_options(tracker: str, config: Path | None, k: int | None, localizer: str | None = None) -> None:
+    """Before any work: the config is read and validated, an option the tracker would
+    ignore is an error (``--config`` with a tracker that has none; ``--k`` above the
+    config's ``measurement.top_k``), and a tracker that cannot run on the localizer too."""
+    from .config import CONFIG_CLASSES, load_config
+    if localizer is not None:
+        from .experiment import not_applicable
+        why = not_applicable(localizer, tracker)
+        if why:
+            raise CarttrackError(f"--tracker {tracker} cannot run on --localizer {localizer}: {why}")
+    if tracker not in CONFIG_CLASSES:
+        if config is not None:
+            raise CarttrackError(f"--config {config} has no effect with --tracker {tracker} (trackers with a config: "
+                                 f"{', '.join(CONFIG_CLASSES)})")
+        return
+    cfg = load_config(tracker, config)
+    top_k = cfg.measurement.top_k
+    if k is not None and k > top_k:
+        raise CarttrackError(f"--k {k} is more than measurement.top_k = {top_k} of the {tracker} config "
+                             f"({config or 'defaults'}): the tracker would use only {top_k} candidates per frame; "
+                             f"lower --k or raise measurement.top_k with --config")
+
+
+def _check_outputs(files=(), folders=()) -> None:
+    """Before any work: every output file and folder can be written."""
+    from .cache import check_output_dir, check_output_file
+    for what, p in folders:
+        if p is not None:
+            check_output_dir(p, what)
+    for what, p in files:
+        if p is not None:
+            check_output_file(p, what)
+
+
 def cmd_run(args) -> int:
     from .cache import default_cache_dir
     from .evaluation import error_stats, format_stats
+    from .experiment import calibration_note
     from .io import write_trajectory
     from .pipeline import run_video
+    out = args.out or Path(f"trajectory_{args.video}.csv")
+    cache = args.cache or default_cache_dir()
+    _check_outputs([("trajectory", out), ("plot", args.plot)], [("cache folder", cache)])
+    _check_tracker_options(args.tracker, args.config, args.k, args.localizer)
     ds, origin, synth = _dataset(args, allow_synthetic=True)
     print(f"data: {origin}")
-    cache = args.cache or default_cache_dir()
+    if args.plot is None and synth is not None and not args.no_plot:
+        _check_outputs([("plot", out.with_suffix(".png"))])
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress)
-    out = args.out or Path(f"trajectory_{args.video}.csv")
     write_trajectory(out, res.trajectory)
     print(f"video {args.video}: {len(res.trajectory)} frames, localizer={args.localizer} tracker={args.tracker}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)}")
+    if args.tracker not in ("none", "tc"):
+        print("calibration: " + calibration_note(args.localizer))
     truth = res.video
     if not truth.labelled and synth is not None:
         from .synthetic import ground_truth_video
@@ -176,20 +217,33 @@ def cmd_evaluate(args) -> int:
     import datetime
     import platform
     from .cache import default_cache_dir
-    from .experiment import evaluate_lovo, markdown_table, write_reports
+    from .config import CONFIG_CLASSES
+    from .experiment import evaluate_lovo, markdown_table, not_applicable, tracker_config_path, write_reports
     from .localizers.registry import LOCALIZER_NAMES
     from .trackers import TRACKER_NAMES
-    ds, origin, _ = _dataset(args)
     locs = _split(args.localizers, LOCALIZER_NAMES, "localizer")
     trks = _split(args.trackers, TRACKER_NAMES, "tracker")
+    cache = args.cache or default_cache_dir()
+    _check_outputs(folders=[("reports folder", args.out_dir), ("cache folder", cache)])
+    if args.config_dir is not None and not args.config_dir.is_dir():
+        raise CarttrackError(f"--config-dir {args.config_dir}: not a folder")
+    if not any(t in CONFIG_CLASSES for t in trks) and args.config_dir is not None:
+        raise CarttrackError(f"--config-dir has no effect with --trackers {args.trackers} (trackers with a config: "
+                             f"{', '.join(CONFIG_CLASSES)})")
+    for t in trks:
+        if t in CONFIG_CLASSES and any(not_applicable(lo, t) is None for lo in locs):
+            _check_tracker_options(t, tracker_config_path(args.config_dir, t), args.k)
     videos = None
     if args.videos:
         try:
             videos = [int(v) for v in args.videos.split(",")]
         except ValueError:
             raise CarttrackError(f"--videos must be comma-separated numbers, got {args.videos!r}") from None
-    ev = evaluate_lovo(ds, locs, trks, args.k, args.cache or default_cache_dir(), args.seed, videos,
+    ds, origin, _ = _dataset(args)
+    ev = evaluate_lovo(ds, locs, trks, args.k, cache, args.seed, videos,
                        args.config_dir, progress=not args.no_progress)
+    for line in ev.notes + ev.skipped:
+        print(line)
     baseline = f"{locs[0]}+tc" if "tc" in trks else None
     header = (f"# carttrack evaluate\n\n- command: `carttrack {' '.join(sys.argv[1:])}`\n- data: {origin}\n"
               f"- machine: {platform.node()} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()})\n"
@@ -203,6 +257,7 @@ def cmd_evaluate(args) -> int:
 def cmd_lowerbound(args) -> int:
     import numpy as np
     from .evaluation import lovo_folds
+    from .paper import SPLIT_NOTE, TABLE_I
     from .pose import lower_bound_errors, lower_bound_rows
     ds, origin, _ = _dataset(args)
     pooled = {}
@@ -215,10 +270,16 @@ def cmd_lowerbound(args) -> int:
             pooled[a][0].append(pe)
             pooled[a][1].append(oe)
     rows = lower_bound_rows({a: (np.concatenate(p), np.concatenate(o)) for a, (p, o) in pooled.items()})
-    print("Table I (d = alpha*d_p[m] + (1-alpha)*d_o[deg]), all frames pooled")
-    print(f"{'alpha':>5}  {'mean pos (m)':>12}  {'mean ori (deg)':>14}")
+    print("Table I (d = alpha*d_p[m] + (1-alpha)*d_o[rad], the paper's Eq. 1), all frames pooled; "
+          "errors in m and deg; the paper's Table I beside ours")
+    print(f"{'alpha':>5}  {'mean pos (m)':>12}  {'mean ori (deg)':>14}  {'median pos (m)':>14}  "
+          f"{'median ori (deg)':>16}  {'paper mean pos':>14}  {'paper mean ori':>14}")
     for r in rows:
-        print(f"{r.alpha:5.1f}  {r.mean_pos_err_m:12.3f}  {r.mean_ori_err_deg:14.2f}")
+        pp = TABLE_I.get(round(r.alpha, 1))
+        paper_cols = f"{pp[0]:14.2f}  {pp[1]:14.2f}" if pp else f"{'-':>14}  {'-':>14}"
+        print(f"{r.alpha:5.1f}  {r.mean_pos_err_m:12.3f}  {r.mean_ori_err_deg:14.2f}  {r.median_pos_err_m:14.3f}  "
+              f"{r.median_ori_err_deg:16.2f}  {paper_cols}")
+    print(SPLIT_NOTE)
     return 0
 
 
@@ -227,7 +288,15 @@ def cmd_smooth(args) -> int:
     from .data import load_dataset
     from .io import read_predictions, write_trajectory
     from .trackers import StoreContext, make_tracker
+    _check_outputs([("trajectory", args.out)])
+    _check_tracker_options(args.tracker, args.config, None)
     meas = read_predictions(args.input)
+    if args.tracker != "none":
+        from .config import load_config
+        top_k = load_config(args.tracker, args.config).measurement.top_k
+        if meas.k > top_k:
+            log.warning("%s has up to %d candidates per frame; the %s tracker uses the first %d "
+                        "(measurement.top_k of its config)", args.input, meas.k, args.tracker, top_k)
     if args.map_data is not None:
         ds = load_dataset(args.map_data)
         refs = [ds.video(v) for v in ds.labelled_ids]

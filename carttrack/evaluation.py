@@ -37,6 +37,12 @@ def lovo_folds(dataset: Dataset, videos: list[int] | None = None):
     ids = dataset.labelled_ids
     if len(ids) < 2:
         raise DataError(dataset.root, "leave-one-video-out needs at least two labelled videos")
+    for v in videos or ():  # every test video checked before the first fold runs
+        if v not in dataset.videos:
+            dataset.video(v)  # raises: no such video
+        if not dataset.videos[v].labelled:
+            raise DataError(dataset.root, f"video {v} is unlabelled: leave-one-video-out tests labelled videos "
+                            f"only (labelled: {', '.join(map(str, ids))})")
     for v in (videos or ids):
         yield dataset.video(v), [dataset.video(r) for r in ids if r != v]
 

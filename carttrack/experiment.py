@@ -17,12 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
+from . import paper
 from .cache import atomic_write_text
+from .config import CONFIG_FILES, load_config
 from .data import Dataset
 from .evaluation import frame_errors, lovo_folds, stats_from_errors
-from .localizers.registry import make_localizer
+from .localizers.registry import REGRESSION_NAMES, make_localizer
 from .measurement import Trajectory
-from .pipeline import store_context
+from .pipeline import CALIBRATED_LOCALIZERS, store_context
 from .pose import lower_bound_errors, lower_bound_rows
 from .trackers import make_tracker
 
@@ -49,6 +51,8 @@ class Evaluation:
     lower_bound: dict = field(default_factory=dict)  # alpha -> (pe, oe) pooled over folds
     ref_pos_m: dict = field(default_factory=dict)    # video -> reference positions of its fold
     gt_pos_m: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)      # methods not run, with the reason
+    notes: list = field(default_factory=list)        # calibration policy and configs, for the reports
 
     @property
     def methods(self) -> list[str]:
@@ -71,6 +75,40 @@ class Evaluation:
 
 def method_name(localizer: str, tracker: str) -> str:
     return localizer if tracker == "none" else f"{localizer}+{tracker}"
+
+
+def calibrates(localizer: str, calibrate: bool | None = None) -> bool:
+    """The one calibration policy of ``run`` and ``evaluate``: the trackers' measurement
+    scales are calibrated from leave-one-video-out pairs inside the reference set for the
+    localizers in ``CALIBRATED_LOCALIZERS`` (cheap: cached features); the trained
+    localizers would need four extra trainings per fold, so their trackers use the
+    config's default scales. ``calibrate`` True/False forces it for every localizer."""
+    return localizer in CALIBRATED_LOCALIZERS if calibrate is None else bool(calibrate)
+
+
+def calibration_note(localizer: str, calibrate: bool | None = None) -> str:
+    """One line for the outputs: how the trackers on ``localizer`` got their scales."""
+    if calibrates(localizer, calibrate):
+        return (f"trackers on {localizer}: measurement scales calibrated on the reference videos "
+                "(each localized against the others)")
+    return (f"trackers on {localizer}: the config's default measurement scales (no calibration: "
+            + ("it would retrain the localizer per reference video)" if calibrate is None else "calibration off)"))
+
+
+def not_applicable(localizer: str, tracker: str) -> str | None:
+    """Why ``tracker`` cannot run on ``localizer`` (None when it can)."""
+    if tracker == "tc" and localizer in REGRESSION_NAMES:
+        return (f"tc (the 4 m temporal constraint) searches a retrieval index; {localizer} is a regressor")
+    return None
+
+
+def tracker_config_path(config_dir: Path | None, tracker: str) -> Path | None:
+    """``config_dir``'s file for ``tracker`` (fixedlag reads smoother.toml, as everywhere), or None
+    when there is no folder, no such file, or the tracker has no config."""
+    if config_dir is None or tracker not in CONFIG_FILES:
+        return None
+    p = Path(config_dir) / CONFIG_FILES[tracker]
+    return p if p.is_file() else None
 
 
 @dataclass
@@ -100,14 +138,35 @@ def fit_and_localize(lname: str, video, refs, *, with_tc: bool, k: int = 10, cac
 
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
-                  config_dir: Path | None = None, progress: bool = False, calibrate: bool = True,
+                  config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
                   localize_fold=None) -> Evaluation:
-    """``calibrate=False`` gives the trackers no calibration pairs: they use their config's
-    default measurement scales (cheap for localizers that must be retrained per pair).
+    """``calibrate``: None = the policy of :func:`calibrates` (the same as ``run``'s); True or
+    False forces calibration pairs on or off for every localizer (off: the config's
+    default measurement scales). A tracker that does not apply to a localizer (``tc`` on a
+    regressor) is skipped up front and listed in ``Evaluation.skipped``.
 
     ``localize_fold(lname, video, refs, with_tc=...) -> FoldLocalization`` replaces the
     default fit-and-localize step (e.g. to read measurements cached by a benchmark)."""
     ev = Evaluation()
+    plan = {}
+    for lname in localizers:
+        plan[lname] = []
+        for tname in trackers:
+            why = not_applicable(lname, tname)
+            if why is None:
+                plan[lname].append(tname)
+            else:
+                ev.skipped.append(f"{method_name(lname, tname)}: skipped, {why}")
+                log.warning("%s", ev.skipped[-1])
+        if any(t not in ("none", "tc") for t in plan[lname]):
+            ev.notes.append(calibration_note(lname, calibrate))
+    for tname in dict.fromkeys(t for ts in plan.values() for t in ts):
+        if tname in CONFIG_FILES:
+            cfg = tracker_config_path(config_dir, tname)
+            load_config(tname, cfg)  # a broken file fails here, before any work
+            if config_dir is not None:
+                ev.notes.append(f"{tname}: config {cfg}" if cfg is not None else
+                                f"{tname}: defaults (no {CONFIG_FILES[tname]} in {config_dir})")
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
@@ -117,23 +176,23 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
             old = ev.lower_bound.get(a)
             ev.lower_bound[a] = (pe, oe) if old is None else (np.concatenate([old[0], pe]), np.concatenate([old[1], oe]))
         for lname in localizers:
-            with_tc = "tc" in trackers
+            with_tc = "tc" in plan[lname]
             if localize_fold is None:
                 fold = fit_and_localize(lname, video, refs, with_tc=with_tc, k=k, cache_dir=cache_dir, seed=seed,
                                         progress=progress)
             else:
                 fold = localize_fold(lname, video, refs, with_tc=with_tc)
             ctx = None
-            for tname in trackers:
+            for tname in plan[lname]:
                 if tname == "tc":
                     traj, secs = fold.tc.best(), fold.tc_seconds
                 elif tname == "none":
                     traj, secs = fold.meas.best(), fold.seconds
                 else:
                     if ctx is None:
-                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrate, progress=progress)
-                    cfg = Path(config_dir) / f"{tname}.toml" if config_dir is not None else None
-                    ctx.config_path = cfg if cfg is not None and cfg.is_file() else None
+                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
+                                            progress=progress)
+                    ctx.config_path = tracker_config_path(config_dir, tname)
                     tracker = make_tracker(tname, ctx)
                     t0 = time.perf_counter()
                     traj = tracker.track(fold.meas)
@@ -186,12 +245,25 @@ def markdown_table(ev: Evaluation, baseline: str | None = None, with_fps: bool =
     return "\n".join(out) + "\n"
 
 
-def lower_bound_markdown(ev: Evaluation) -> str:
-    out = ["| alpha | mean pos (m) | mean ori (deg) | median pos (m) | median ori (deg) |", "|---|---|---|---|---|"]
-    for r in lower_bound_rows(ev.lower_bound):
+def lower_bound_markdown(ev: Evaluation, with_paper: bool = True) -> str:
+    """Table I of this evaluation (d_o in radians in Eq. 1, errors reported in m and deg),
+    and the paper's Table I beside it."""
+    rows = lower_bound_rows(ev.lower_bound)
+    out = ["Eq. (1): d = alpha * d_p [m] + (1 - alpha) * d_o [rad] (the paper's definition); errors in m and deg.",
+           "", "| alpha | mean pos (m) | mean ori (deg) | median pos (m) | median ori (deg) |", "|---|---|---|---|---|"]
+    for r in rows:
         out.append(f"| {r.alpha:.1f} | {r.mean_pos_err_m:.3f} | {r.mean_ori_err_deg:.2f} | "
                    f"{r.median_pos_err_m:.3f} | {r.median_ori_err_deg:.2f} |")
-    return "\n".join(out) + "\n"
+    text = "\n".join(out) + "\n"
+    if with_paper:
+        text += "\nThe paper's Table I next to ours. " + paper.SPLIT_NOTE + "\n\n" + paper.table_i_markdown(rows)
+    return text
+
+
+def paper_table_ii_markdown(ev: Evaluation) -> str:
+    """The paper's Table II next to the methods of this evaluation that stand in for its rows."""
+    ours = {m: ev.stats(m) for m in ev.methods}
+    return paper.SPLIT_NOTE + "\n\n" + paper.table_ii_markdown(ours)
 
 
 def csv_text(ev: Evaluation, baseline: str | None = None) -> str:
@@ -210,8 +282,10 @@ def write_reports(ev: Evaluation, out_dir: Path, baseline: str | None = None, he
     """evaluate.md, evaluate.csv, fig5.png and per-video trajectory plots, written atomically."""
     out_dir = Path(out_dir)
     paths = {}
-    md = header + "## Leave-one-video-out\n\n" + markdown_table(ev, baseline, with_fps=True)
-    md += "\n## Lower bound (optimal nearest neighbour, Eq. 1, d_o in degrees)\n\n" + lower_bound_markdown(ev)
+    md = header + "".join(f"- {n}\n" for n in ev.notes + ev.skipped) + ("\n" if ev.notes or ev.skipped else "")
+    md += "## Leave-one-video-out\n\n" + markdown_table(ev, baseline, with_fps=True)
+    md += "\n## Table II of the paper next to ours\n\n" + paper_table_ii_markdown(ev)
+    md += "\n## Table I: lower bound (optimal nearest neighbour, Eq. 1)\n\n" + lower_bound_markdown(ev)
     paths["markdown"] = atomic_write_text(out_dir / "evaluate.md", md)
     paths["csv"] = atomic_write_text(out_dir / "evaluate.csv", csv_text(ev, baseline))
     if plots:

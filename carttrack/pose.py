@@ -3,11 +3,12 @@
 Conventions: positions ``pos_m`` are (x, y) in metres on the floor plane, headings
 ``heading_rad`` in radians (see :mod:`carttrack.angles`).
 
-Eq. (1) of EgoCart combines the two errors as ``d = alpha * d_p + (1 - alpha) * d_o``.
-Here ``d_p`` is in metres and ``d_o`` in **degrees**: the paper reports orientation
-errors in degrees and its Table I sweeps alpha over [0, 1] against metres and
-degrees, so with degrees the sweep spans the whole trade-off (at alpha = 0.5 one
-degree weighs as much as one metre; near alpha = 1 the position term dominates).
+Eq. (1) of EgoCart combines the two errors as ``d = alpha * d_p + (1 - alpha) * d_o``
+with ``d_p`` in metres and ``d_o`` in **radians**, as the paper defines it: its Table I
+(optimal nearest neighbour, ``../shared/egocart/PAPER.md``) has the shape of radians
+(alpha = 0.1 already gives 0.32 m / 1.73 deg), not of degrees (with degrees one degree
+would weigh as much as one metre at alpha = 0.5). Errors are *reported* in metres and
+degrees.
 """
 from __future__ import annotations
 
@@ -55,11 +56,16 @@ def orientation_error_deg(heading_a_rad, heading_b_rad) -> np.ndarray:
     return np.abs(np.degrees(angle_diff_rad(heading_a_rad, heading_b_rad)))
 
 
-def eq1_distance(d_p_m, d_o_deg, alpha: float):
-    """The paper's Eq. (1): d = alpha * d_p + (1 - alpha) * d_o (metres, degrees)."""
+def orientation_error_rad(heading_a_rad, heading_b_rad) -> np.ndarray:
+    """Absolute wrapped heading difference(s), in radians, in [0, pi]."""
+    return np.abs(angle_diff_rad(heading_a_rad, heading_b_rad))
+
+
+def eq1_distance(d_p_m, d_o_rad, alpha: float):
+    """The paper's Eq. (1): d = alpha * d_p + (1 - alpha) * d_o (metres, radians)."""
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must lie in [0, 1], got {alpha}")
-    return alpha * np.asarray(d_p_m) + (1.0 - alpha) * np.asarray(d_o_deg)
+    return alpha * np.asarray(d_p_m) + (1.0 - alpha) * np.asarray(d_o_rad)
 
 
 @dataclass(frozen=True)
@@ -76,7 +82,7 @@ def lower_bound_errors(query_pos_m, query_heading_rad, ref_pos_m, ref_heading_ra
     """Per-frame errors of the *optimal* nearest neighbour among the reference poses.
 
     For every query pose and every alpha, the reference pose that minimises Eq. (1)
-    against the true query pose is taken as the estimate; this bounds what any 1-NN
+    (d_o in radians) against the true query pose is taken as the estimate; this bounds what any 1-NN
     retrieval over these references can reach. Returns alpha -> (pos err m, ori err deg).
     """
     qp = np.asarray(query_pos_m, float)
@@ -86,12 +92,12 @@ def lower_bound_errors(query_pos_m, query_heading_rad, ref_pos_m, ref_heading_ra
     out = {a: (np.empty(len(qp)), np.empty(len(qp))) for a in alphas}
     for s in range(0, len(qp), chunk):
         dp = position_error_m(qp[s:s + chunk, None, :], rp[None, :, :])
-        do = orientation_error_deg(qh[s:s + chunk, None], rh[None, :])
+        do = orientation_error_rad(qh[s:s + chunk, None], rh[None, :])
         rows = np.arange(dp.shape[0])
         for a in alphas:
             j = np.argmin(eq1_distance(dp, do, a), axis=1)
             out[a][0][s:s + chunk] = dp[rows, j]
-            out[a][1][s:s + chunk] = do[rows, j]
+            out[a][1][s:s + chunk] = np.degrees(do[rows, j])
     return out
 
 

@@ -29,7 +29,8 @@ sys.path.insert(0, str(HERE.parent))
 from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
 from carttrack.data import load_dataset  # noqa: E402
 from carttrack.evaluation import reference_for  # noqa: E402
-from carttrack.experiment import evaluate_lovo, lower_bound_markdown, markdown_table, write_reports  # noqa: E402
+from carttrack.experiment import (evaluate_lovo, lower_bound_markdown, markdown_table, paper_table_ii_markdown,  # noqa: E402
+                                  write_reports)
 from carttrack.features import EfficientNetLite0, FeatureStore  # noqa: E402
 from carttrack.localizers.registry import make_localizer  # noqa: E402
 from carttrack.pipeline import store_context  # noqa: E402
@@ -197,7 +198,8 @@ def main(argv=None) -> int:
     if args.synthetic:
         md += ("\n## Does the tracker beat per-frame 1-NN on every labelled video? (issue 5's criterion; "
                "the default tracker of `carttrack run` is the smoother)\n\n" + versus_top1(ev, trackers))
-    md += "\n## Table I: lower bound (optimal nearest neighbour; d = alpha*d_p[m] + (1-alpha)*d_o[deg])\n\n"
+    md += "\n## Table II of the paper next to ours\n\n" + paper_table_ii_markdown(ev)
+    md += "\n## Table I: lower bound (optimal nearest neighbour; d = alpha*d_p[m] + (1-alpha)*d_o[rad])\n\n"
     md += lower_bound_markdown(ev)
     if not args.synthetic:
         md += "\n## Targets of the tracker issue, checked on this run\n\n" + targets(ev, ds, cache, args.k, args.seed, trackers)

@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from carttrack import paper  # noqa: E402
 from carttrack.cache import atomic_save_npz, atomic_write_text, default_cache_dir, load_npz, stable_hash  # noqa: E402
 from carttrack.data import Dataset, Video, load_dataset  # noqa: E402
 from carttrack.evaluation import frame_errors, lovo_folds, stats_from_errors  # noqa: E402
@@ -45,10 +46,8 @@ from carttrack.models import reference_key, video_key  # noqa: E402
 
 log = logging.getLogger("localizers_benchmark")
 
-# EgoCart (ICPR 2018) Table II could not be looked up with the search tools available
-# to this project (only the front matter of the author's thesis was reachable), so no
-# published numbers are quoted; the column stays empty rather than guessed.
-PAPER_TABLE_II: dict[str, dict] = {}
+# EgoCart (ICPR 2018) Table II, on the paper's own split: carttrack method name -> "P.E. m / O.E. deg" (means)
+PAPER_TABLE_II: dict[str, str] = {ours: f"{v[0]:.2f} m / {v[1]:.2f} deg" for ours, v in paper.TABLE_II.values()}
 
 
 # --- Measurements on disk ------------------------------------------------------------
@@ -353,17 +352,17 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
          "with pe > 2 m. 'all' pools every frame of the five folds.", ""]
     L += ["## Overall (all 10,259 labelled frames pooled)" if sum(len(ds.video(v)) for v in ds.labelled_ids) == 10259
           else "## Overall (all labelled frames pooled)", "",
-          "| localizer | row | pe_mean | pe_median | oe_mean | oe_median | p95 | max | >2 m % | paper Table II |",
+          "| localizer | row | pe_mean | pe_median | oe_mean | oe_median | p95 | max | >2 m % | paper Table II (mean) |",
           "|---|---|---|---|---|---|---|---|---|---|"]
+    ours = {}
     for name, r in results.items():
         for mode, errs in r["errors"].items():
             s = _stats_rows(errs)["all"]
-            paper = PAPER_TABLE_II.get(name, {}).get(mode, "n/a (not found)")
-            L.append(f"| {PAPER_NAMES.get(name, name)} | {ROW_LABEL[mode]} | {_fmt_stats(s)} | {paper} |")
-    L += ["", "Paper numbers: EgoCart (ICPR 2018) Table II could not be looked up with the search tools "
-          "available here (only the front matter of E. Spera's PhD thesis was reachable), so none are "
-          "quoted. They would not be directly comparable anyway: the paper trains on videos "
-          "0,1,2,4,6,8 and tests on 3,5,7; here it is leave-one-video-out over 0,1,2,4,6.", ""]
+            method = f"{name}+tc" if mode == "tc" else name
+            ours[method] = s
+            L.append(f"| {PAPER_NAMES.get(name, name)} | {ROW_LABEL[mode]} | {_fmt_stats(s)} | "
+                     f"{PAPER_TABLE_II.get(method, 'not in the paper')} |")
+    L += ["", "## Table II of the paper next to ours", "", paper.SPLIT_NOTE, "", paper.table_ii_markdown(ours)]
     L += ["## Per video", "", "| localizer | row | video | frames | pe_mean | pe_median | oe_mean | oe_median | p95 | "
           "max | >2 m % |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in results.items():

@@ -28,7 +28,6 @@ from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
 from carttrack.data import load_dataset  # noqa: E402
 from carttrack.experiment import FoldLocalization, evaluate_lovo, markdown_table  # noqa: E402
 from carttrack.localizers.registry import REGRESSION_NAMES  # noqa: E402
-from carttrack.pipeline import CALIBRATED_LOCALIZERS  # noqa: E402
 
 
 PAPER_NOTE = ("The paper's column stays empty: EgoCart (ICPR 2018) Table II could not be looked up with the "
@@ -80,7 +79,7 @@ def main(argv=None) -> int:
         # the 4 m constraint restricts a retrieval search: a regressor has none
         trk = [t for t in trackers if not (t == "tc" and loc in REGRESSION_NAMES)]
         ev = evaluate_lovo(ds, [loc], trk, args.k, cache, args.seed,
-                           calibrate=args.calibrate_all or loc in CALIBRATED_LOCALIZERS, localize_fold=cached_fold)
+                           calibrate=True if args.calibrate_all else None, localize_fold=cached_fold)
         print(f"{loc}: {time.perf_counter() - t0:.0f} s", flush=True)
         sections += f"## {loc}: per video\n\n" + markdown_table(ev, f"{loc}+tc" if f"{loc}+tc" in ev.methods else None,
                                                              with_fps=True) + "\n"

@@ -46,8 +46,10 @@ def test_lower_bound_closed_form():
     rows = {r.alpha: r for r in lower_bound(np.zeros((1, 2)), np.zeros(1), ref_pos, ref_head)}
     assert rows[1.0].mean_pos_err_m == 0.0 and rows[1.0].mean_ori_err_deg == pytest.approx(90.0)
     assert rows[0.0].mean_pos_err_m == 1.0 and rows[0.0].mean_ori_err_deg == 0.0
-    # d = a*1 vs d = (1-a)*90: the position-exact ref wins once a > 90/91
-    assert rows[0.9].mean_pos_err_m == 1.0
+    # Eq. (1) with d_o in radians (the paper's definition): d = a*1 vs d = (1-a)*pi/2, so the
+    # heading-exact ref (1 m off) wins while a < (pi/2)/(1+pi/2) = 0.611, the position-exact one after
+    assert rows[0.6].mean_pos_err_m == 1.0 and rows[0.6].mean_ori_err_deg == 0.0
+    assert rows[0.7].mean_pos_err_m == 0.0 and rows[0.7].mean_ori_err_deg == pytest.approx(90.0)
     # lower bound is monotone: more alpha, never more position error
     pes = [rows[a].mean_pos_err_m for a in sorted(rows)]
     assert all(b <= a for a, b in zip(pes, pes[1:]))
