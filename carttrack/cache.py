@@ -99,8 +99,8 @@ def check_output_file(path: str | Path, what: str = "output") -> Path:
     target = resolve_target(path)
     try:
         st = os.stat(target)
-    except FileNotFoundError:
-        st = None
+    except (FileNotFoundError, NotADirectoryError):
+        st = None  # the folder checks below say why
     except OSError as e:
         raise OutputError(f"{path}: cannot write {what}: {e.strerror}") from None
     if st is not None and not stat.S_ISREG(st.st_mode):
@@ -192,7 +192,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     target = check_output_file(path)
     try:
         old_mode = stat.S_IMODE(os.stat(target).st_mode)
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         old_mode = None
     except OSError as e:
         raise OutputError(f"{path}: cannot write: {e.strerror or e}") from None

@@ -212,7 +212,7 @@ def csv_rows(path: Path, lines):
         except StopIteration:
             return
         except csv.Error as e:
-            raise DataError(path, f"malformed CSV: {e}", line=reader.line_num) from None
+            raise DataError(path, f"malformed CSV: {e}", line=reader.line_num + 1) from None  # the line being read
         yield reader.line_num, fields
 
 

@@ -19,7 +19,7 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
-from .cache import CorruptCacheEntry, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash, warn_once
+from .cache import CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash, warn_once
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -143,8 +143,11 @@ class FeatureStore:
                 log.info("features from cache %s", path)
                 return feats
         feats = self.extractor.extract(list(image_paths), names, progress=self.progress)
-        atomic_save_npz(path, names=np.array(names), features=feats)
-        log.info("features written to %s", path)
+        try:
+            atomic_save_npz(path, names=np.array(names), features=feats)
+            log.info("features written to %s", path)
+        except OutputError as e:  # the cache only saves time: go on without it
+            warn_once(f"write:{self.folder()}", "features not cached: %s", e)
         return feats
 
     def _load_entry(self, path: Path, names: list[str]) -> np.ndarray | None:

@@ -123,7 +123,7 @@ def _rows(path: Path, text: str):
             except StopIteration:
                 return
             except csv.Error as e:
-                raise DataError(path, f"malformed CSV: {e}", line=reader.line_num) from None
+                raise DataError(path, f"malformed CSV: {e}", line=reader.line_num + 1) from None  # the line being read
             yield reader.line_num, row
     return cols, gen()
 
