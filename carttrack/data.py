@@ -202,17 +202,35 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
     return kind or "blind", rows
 
 
+class LineCounter:
+    """Iterates lines and counts them: when the csv module fails on a record, the line it
+    was parsing is the last one it took (``csv`` itself counts differently by case)."""
+
+    def __init__(self, lines):
+        self._it = iter(lines)
+        self.taken = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        line = next(self._it)
+        self.taken += 1
+        return line
+
+
 def csv_rows(path: Path, lines):
     """``(line number, fields)`` of CSV lines; a csv module error (e.g. a field over its
     size limit) becomes a :class:`DataError` naming the file and the line."""
-    reader = csv.reader(lines)
+    counter = LineCounter(lines)
+    reader = csv.reader(counter)
     while True:
         try:
             fields = next(reader)
         except StopIteration:
             return
         except csv.Error as e:
-            raise DataError(path, f"malformed CSV: {e}", line=reader.line_num + 1) from None  # the line being read
+            raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
         yield reader.line_num, fields
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from .angles import wrap_rad
 from .cache import atomic_write_text
-from .data import COORD_LIMIT_M, name_problem, parse_name
+from .data import COORD_LIMIT_M, LineCounter, name_problem, parse_name
 from .errors import DataError
 from .measurement import Measurements, Trajectory
 
@@ -108,11 +108,12 @@ def _float(path, lineno, row, col, limit: float) -> float:
 
 def _rows(path: Path, text: str):
     """(line number, dict) of the data rows and the header; csv errors as DataError."""
-    reader = csv.DictReader(io.StringIO(text))
+    counter = LineCounter(text.splitlines(keepends=True))
+    reader = csv.DictReader(counter)
     try:
         fieldnames = reader.fieldnames
     except csv.Error as e:
-        raise DataError(path, f"malformed CSV: {e}", line=1) from None
+        raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
     cols = [c.strip() for c in (fieldnames or [])]
     reader.fieldnames = cols
 
@@ -123,7 +124,7 @@ def _rows(path: Path, text: str):
             except StopIteration:
                 return
             except csv.Error as e:
-                raise DataError(path, f"malformed CSV: {e}", line=reader.line_num + 1) from None  # the line being read
+                raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
             yield reader.line_num, row
     return cols, gen()
 
