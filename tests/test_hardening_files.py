@@ -230,6 +230,113 @@ def test_a_write_failure_after_the_work_is_one_line(tmp_path, capsys, monkeypatc
     assert not out.exists() and not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
+# --- 5: modes, links, non-regular targets ------------------------------------------------
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_new_files_respect_the_umask(tmp_path, umask, mode):
+    old = os.umask(umask)
+    try:
+        p = atomic_write_text(tmp_path / "a.txt", "x")
+        q = atomic_save_npz(tmp_path / "b.npz", a=np.zeros(2))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == mode and stat.S_IMODE(q.stat().st_mode) == mode
+
+
+def test_an_existing_files_mode_is_kept(tmp_path):
+    p = tmp_path / "a.csv"
+    p.write_text("old")
+    os.chmod(p, 0o640)
+    atomic_write_text(p, "new")
+    assert p.read_text() == "new" and stat.S_IMODE(p.stat().st_mode) == 0o640
+
+
+def test_writes_go_through_symlinks(tmp_path):
+    real = tmp_path / "sub" / "real.csv"
+    real.parent.mkdir()
+    real.write_text("old")
+    link = tmp_path / "link.csv"
+    link.symlink_to(real)
+    atomic_write_text(link, "new")
+    assert link.is_symlink() and real.read_text() == "new"
+    dangling = tmp_path / "dangling.csv"
+    dangling.symlink_to(tmp_path / "target.csv")
+    atomic_write_text(dangling, "made")
+    assert dangling.is_symlink() and (tmp_path / "target.csv").read_text() == "made"
+
+
+def test_non_regular_targets_are_refused(tmp_path):
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(OutputError, match="FIFO"):
+        atomic_write_text(fifo, "x")
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    with pytest.raises(OutputError, match="character device"):
+        check_output_file("/dev/null")
+    link = tmp_path / "l"
+    link.symlink_to(fifo)
+    with pytest.raises(OutputError, match="FIFO"):
+        atomic_write_text(link, "x")
+    with pytest.raises(OutputError, match="directory"):
+        atomic_write_text(tmp_path, "x")
+
+
+# --- 8: every file carttrack writes reads back ---------------------------------------------
+
+def _traj(t, cov=None, pos=None):
+    n = len(t)
+    pos = np.column_stack([np.linspace(-3, 3, n), np.linspace(1, 2, n)]) if pos is None else pos
+    return Trajectory(tuple(f"f{i}" for i in range(n)), np.asarray(t, float), pos,
+                      np.linspace(-math.pi, math.pi - 0.1, n), cov, "test")
+
+
+@pytest.mark.parametrize("t", [
+    [1.0, 1.001, 1.002],                        # 1 ms apart
+    [0.5, 0.50001, 0.500011],                   # 10 us, then 1 us apart
+    [1.7e9, 1.7e9 + 0.001, 1.7e9 + 0.002],      # unix times, 1 ms apart
+    [-5.0, 0.0, 1.0 / 3.0],
+])
+def test_times_read_back_exactly(tmp_path, t):
+    r = read_trajectory(write_trajectory(tmp_path / "t.csv", _traj(t)))
+    assert r.t_s.tolist() == list(t)
+
+
+def test_covariances_read_back(tmp_path):
+    good = np.diag([0.04, 0.09, 0.01])
+    good[0, 1] = good[1, 0] = 0.01
+    cov = np.stack([good, np.zeros((3, 3)), np.full((3, 3), np.nan),
+                    np.array([[1.0, 1.0, 0], [1.0, 1.0, 0], [0, 0, -1e-12]]),  # singular and slightly negative
+                    np.diag([1e-20, 1e6, 1e-30])])
+    p = write_trajectory(tmp_path / "t.csv", _traj(np.arange(5.0), cov))
+    r = read_trajectory(p)
+    np.testing.assert_array_equal(r.cov[0][:2, :2], good[:2, :2])  # exact
+    assert r.cov[0][2, 2] == pytest.approx(good[2, 2], rel=1e-12)  # written as its square root
+    assert np.isnan(r.cov[2]).all()  # written as unknown, read as unknown
+    for i in (1, 3, 4):
+        c = r.cov[i]
+        assert c[0, 0] > 0 and c[0, 0] * c[1, 1] - c[0, 1] ** 2 > 0 and c[2, 2] > 0
+    np.testing.assert_allclose(r.cov[3][:2, :2], cov[3][:2, :2], atol=1e-8)
+    # a prediction file needs a covariance on every row (or none): one clear error
+    with pytest.raises(DataError, match="column 'cov_xx' is empty") as e:
+        read_predictions(p)
+    assert e.value.line == 4
+    # and without the unknown row, the file feeds a tracker
+    ok = _traj(np.arange(4.0), np.delete(cov, 2, axis=0))
+    m = read_predictions(write_trajectory(tmp_path / "ok.csv", ok))
+    assert np.isfinite(m.cov).all()
+
+
+def test_smooth_output_reads_back_for_every_tracker(tmp_path):
+    src = tmp_path / "in.csv"
+    src.write_text("t,x,y,theta\n" + "".join(f"{i * 1e-4 + 100:.4f},{0.001 * i:.4f},0,0\n" for i in range(40)))
+    for tracker in ("none", "pf", "ukf", "smoother", "fixedlag"):
+        out = tmp_path / f"{tracker}.csv"
+        assert main(["smooth", str(src), "--out", str(out), "--tracker", tracker]) == 0
+        r = read_trajectory(out)
+        assert len(r) == 40
+        assert main(["smooth", str(out), "--out", str(tmp_path / "again.csv"), "--tracker", "none"]) == 0
+
+
 def test_a_failed_cache_write_only_warns(store_and_images, monkeypatch, caplog):
     import carttrack.cache as cache
     store, ext, paths, names = store_and_images
