@@ -37,7 +37,7 @@ import numpy as np
 from .angles import wrap_rad
 from .cache import atomic_write_text
 from .data import COORD_LIMIT_M, LineCounter, name_problem, parse_name
-from .errors import DataError
+from .errors import CarttrackError, DataError
 from .measurement import Measurements, Trajectory
 
 TRAJ_COLUMNS = ["name", "t", "x", "y", "u", "v", "theta"]
@@ -46,7 +46,7 @@ POS_COV_COLUMNS = COV_COLUMNS[:3]
 UNIT_TOL = 0.05
 T_LIMIT_S = 1e10            # |t| at most this (unix times fit; 1e300 does not)
 SCORE_LIMIT = 1e6           # |score|
-VAR_LIMIT = COORD_LIMIT_M ** 2
+VAR_LIMIT = 1e30            # a variance (m^2, rad^2) at most this: beyond it means "no idea" (written as unknown)
 NAME_T_TOL_S = 1e-3         # an EgoCart name's time (frame / 60) and the t column may differ by this much
 COV_FLOOR_ABS = 1e-12       # written covariances: eigenvalues lifted to at least this (m^2, rad^2) ...
 COV_FLOOR_REL = 1e-9        # ... and this fraction of the largest, so the file reads back positive definite
@@ -64,7 +64,8 @@ def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str
     covariance are written exactly; a singular or slightly indefinite covariance is
     lifted to the smallest positive definite one (eigenvalues at least
     ``COV_FLOOR_ABS`` and ``COV_FLOOR_REL`` of the largest); a frame whose covariance
-    is not finite gets empty covariance fields (unknown)."""
+    is not finite (or beyond ``VAR_LIMIT``) gets empty covariance fields (unknown). A
+    position beyond ``COORD_LIMIT_M`` (a diverged tracker) is an error: nothing is written."""
     from .trackers.common import ensure_psd
     extra_columns = extra_columns or {}
     cols = TRAJ_COLUMNS + (COV_COLUMNS if traj.cov is not None else []) + list(extra_columns)
@@ -72,13 +73,19 @@ def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     u, v = np.cos(traj.heading_rad), np.sin(traj.heading_rad)
+    far = ~(np.abs(traj.pos_m) <= COORD_LIMIT_M).all(axis=1)
+    if far.any():
+        i = int(np.argmax(far))
+        raise CarttrackError(f"{path}: not written: frame {traj.names[i]} is at ({traj.pos_m[i, 0]:.4g}, "
+                             f"{traj.pos_m[i, 1]:.4g}) m, beyond the +-{COORD_LIMIT_M:g} m that a trajectory "
+                             "file may hold (the tracker diverged)")
     cov = None
     if traj.cov is not None:
-        cov = np.asarray(traj.cov, float)
+        cov = np.asarray(traj.cov, float).copy()
         ok = np.isfinite(cov).all(axis=(1, 2))
-        cov = cov.copy()
         if ok.any():
             cov[ok] = ensure_psd(cov[ok], COV_FLOOR_ABS, rel=COV_FLOOR_REL)
+        ok &= (np.abs(cov) <= VAR_LIMIT).all(axis=(1, 2))
     for i, name in enumerate(traj.names):
         row = [name, _num(traj.t_s[i]), f"{traj.pos_m[i, 0]:.6f}", f"{traj.pos_m[i, 1]:.6f}",
                f"{u[i]:.6f}", f"{v[i]:.6f}", f"{traj.heading_rad[i]:.6f}"]
@@ -204,7 +211,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
                 cxx, cxy, cyy = (_float(path, lineno, row, c, VAR_LIMIT) for c in POS_COV_COLUMNS)
                 if cxx <= 0 or cyy <= 0 or cxx * cyy - cxy * cxy <= 0:
                     raise DataError(path, "position covariance is not positive definite", line=lineno)
-                sh = (_float(path, lineno, row, "sigma_heading_rad", COORD_LIMIT_M)
+                sh = (_float(path, lineno, row, "sigma_heading_rad", math.sqrt(VAR_LIMIT))
                       if "sigma_heading_rad" in have else math.pi)
                 if sh <= 0:
                     raise DataError(path, "sigma_heading_rad must be positive", line=lineno)

@@ -326,6 +326,16 @@ def test_covariances_read_back(tmp_path):
     assert np.isfinite(m.cov).all()
 
 
+def test_huge_covariance_is_unknown_and_a_diverged_position_is_not_written(tmp_path):
+    from carttrack.errors import CarttrackError
+    cov = np.stack([np.diag([1e16, 1e16, 1e4]), np.diag([1e31, 1.0, 1.0])])  # a PF after a huge gap; beyond
+    r = read_trajectory(write_trajectory(tmp_path / "t.csv", _traj([0.0, 1.0], cov)))
+    assert r.cov[0][0, 0] == 1e16 and np.isnan(r.cov[1]).all()
+    with pytest.raises(CarttrackError, match="beyond"):
+        write_trajectory(tmp_path / "far.csv", _traj([0.0, 1.0], pos=np.array([[0.0, 0.0], [2e6, 0.0]])))
+    assert not (tmp_path / "far.csv").exists()
+
+
 def test_smooth_output_reads_back_for_every_tracker(tmp_path):
     src = tmp_path / "in.csv"
     src.write_text("t,x,y,theta\n" + "".join(f"{i * 1e-4 + 100:.4f},{0.001 * i:.4f},0,0\n" for i in range(40)))
