@@ -183,7 +183,7 @@ def _check_range(path, key: str, f: dataclasses.Field, value) -> None:
         raise ConfigError(f"{path}: key {key!r} must be a finite number, got {value}")
     lo, hi = numeric_range(f)
     if not lo <= value <= hi:
-        shown = f"{value:.6g}" if isinstance(value, float) else (str(value) if abs(value) < 10 ** 15 else f"{value:.3g}")
+        shown = f"{value:.6g}" if isinstance(value, float) or abs(value) >= 10 ** 15 else str(value)
         raise ConfigError(f"{path}: key {key!r} must lie in [{lo:g}, {hi:g}], got {shown}")
 
 

@@ -63,16 +63,16 @@ def name_problem(name: str) -> str | None:
     """Why ``name`` is not an EgoCart frame name (None when it is one)."""
     m = NAME_RE.match(name)
     if not m:
-        return (f"bad frame name {_short(name)}: expected [VIDEO(L|R)]FRAME.jpg, e.g. 4L012340.jpg or "
+        return (f"bad frame name {short_repr(name)}: expected [VIDEO(L|R)]FRAME.jpg, e.g. 4L012340.jpg or "
                 "018020.jpg")
     if int(m.group(3)) > FRAME_MAX:
-        return f"frame number of {_short(name)} is out of range (0..{FRAME_MAX})"
+        return f"frame number of {short_repr(name)} is out of range (0..{FRAME_MAX})"
     if m.group(1) is not None and int(m.group(1)) > VIDEO_MAX:
-        return f"video number of {_short(name)} is out of range (0..{VIDEO_MAX})"
+        return f"video number of {short_repr(name)} is out of range (0..{VIDEO_MAX})"
     return None
 
 
-def _short(s: str, n: int = 60) -> str:
+def short_repr(s: str, n: int = 60) -> str:
     return repr(s if len(s) <= n else s[:n] + "...")
 
 
@@ -173,7 +173,8 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
         try:
             vals = [float(f) for f in fields[1:1 + nnum]]
         except ValueError:
-            raise DataError(path, f"malformed row: non-numeric value in {fields[1:1 + nnum]}",
+            shown = ", ".join(short_repr(f, 20) for f in fields[1:1 + nnum])
+            raise DataError(path, f"malformed row: non-numeric value in [{shown}]",
                             line=lineno) from None
         if not all(math.isfinite(x) for x in vals):
             raise DataError(path, "malformed row: NaN or infinite value", line=lineno)
@@ -191,7 +192,7 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
                 try:
                     zone = int(fields[5])
                 except ValueError:
-                    raise DataError(path, f"zone c must be an integer, got {fields[5]!r}",
+                    raise DataError(path, f"zone c must be an integer, got {short_repr(fields[5], 20)}",
                                     line=lineno) from None
         else:
             norm = math.sqrt(sum(q * q for q in vals[3:7]))

@@ -19,7 +19,8 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
-from .cache import CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash, warn_once
+from .cache import (CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash,
+                    warn_once)
 from .errors import DataError
 
 log = logging.getLogger(__name__)

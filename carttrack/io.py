@@ -36,7 +36,7 @@ import numpy as np
 
 from .angles import wrap_rad
 from .cache import atomic_write_text
-from .data import COORD_LIMIT_M, LineCounter, name_problem, parse_name
+from .data import COORD_LIMIT_M, LineCounter, short_repr, name_problem, parse_name
 from .errors import CarttrackError, DataError
 from .measurement import Measurements, Trajectory
 
@@ -226,7 +226,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
         cand = (x, y, h, score, cov)
         if rank == 0:
             if name is not None and frames and frames[-1]["key"] == key:
-                raise DataError(path, f"duplicate frame {key!r}", line=lineno)
+                raise DataError(path, f"duplicate frame {short_repr(key)}", line=lineno)
             if frames and t <= frames[-1]["t"]:
                 what = "duplicate" if t == frames[-1]["t"] else "unsorted"
                 raise DataError(path, f"{what} time t={t:.10g}: times must increase from frame to frame "
@@ -234,7 +234,8 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
             frames.append({"key": key, "name": name, "t": t, "cands": [cand], "line": lineno})
         else:
             if not frames or frames[-1]["key"] != key:
-                raise DataError(path, f"rank {rank} row for frame {key!r} does not follow its rank 0 row", line=lineno)
+                raise DataError(path, f"rank {rank} row for frame {short_repr(key)} does not follow its rank 0 row",
+                                line=lineno)
             if rank != len(frames[-1]["cands"]):
                 raise DataError(path, f"rank {rank} out of order: expected {len(frames[-1]['cands'])}", line=lineno)
             if t != frames[-1]["t"]:
@@ -248,7 +249,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
         seen = set()
         for f, nm in zip(frames, names):
             if nm in seen:
-                raise DataError(path, f"duplicate frame {nm!r}", line=f["line"])
+                raise DataError(path, f"duplicate frame {short_repr(nm)}", line=f["line"])
             seen.add(nm)
     n, k = len(frames), max(len(f["cands"]) for f in frames)
     pos = np.zeros((n, k, 2))
