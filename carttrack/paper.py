@@ -8,9 +8,9 @@ Position errors in metres, orientation errors in degrees.
 """
 from __future__ import annotations
 
-SPLIT_NOTE = ("The paper's numbers are on its own split (train videos 0, 1, 2, 4, 6, 8; test videos 3, 5, 7), "
-              "ours are leave-one-video-out over the labelled videos 0, 1, 2, 4, 6 (four reference videos per "
-              "fold, not six): compare shapes and ranks, not digits.")
+SPLIT_NOTE = ("The paper's numbers are on its own split of EgoCart (train videos 0, 1, 2, 4, 6, 8; test videos "
+              "3, 5, 7); ours are leave-one-video-out over the labelled videos of this dataset (on EgoCart 0, 1, "
+              "2, 4, 6: four reference videos per fold, not six): compare shapes and ranks, not digits.")
 
 # Table I: alpha -> (mean P.E. m, mean O.E. deg, median P.E. m, median O.E. deg);
 # d = alpha * d_p[m] + (1 - alpha) * d_o[rad]
