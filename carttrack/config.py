@@ -158,11 +158,66 @@ class UKFConfig:
     ukf: UKFSection = field(default_factory=UKFSection)
 
 
-CONFIG_CLASSES = {"pf": PFConfig, "smoother": SmootherConfig, "fixedlag": SmootherConfig, "ukf": UKFConfig}
-CONFIG_FILES = {"pf": "pf.toml", "smoother": "smoother.toml", "fixedlag": "smoother.toml", "ukf": "ukf.toml"}
+@dataclass(frozen=True)
+class LocalFeatureSection:
+    """Local features per image (carttrack/geometry/local_features.py); every key keys the cache."""
+
+    max_keypoints: int = 300             # strongest SIFT keypoints kept per image
+    contrast_threshold: float = 0.02     # SIFT contrastThreshold (OpenCV's default 0.04 finds too few on plain shelves)
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """Pinhole camera at 256x144 (carttrack/geometry/camera.py), scaled for other sizes."""
+
+    calibrate: bool = True               # fit focal_px, yaw_sign and lateral_sign on consecutive reference frames
+    focal_px: float = 140.0              # focal length in pixels at 256x144 (used when not calibrated)
+    yaw_sign: int = -1                   # heading change = yaw_sign * camera yaw (used when not calibrated)
+    lateral_sign: int = -1               # floor bearing = heading + lateral_sign * camera bearing (used when not calibrated)
+    calibration_pairs: int = 300         # frame pairs (1 to 4 frames apart) sampled for the calibration
+    focal_min_px: float = 90.0           # focal lengths searched by the calibration
+    focal_max_px: float = 240.0
+
+
+@dataclass(frozen=True)
+class VerifySection:
+    """Geometric verification of retrieval candidates (carttrack/geometry/verification.py)."""
+
+    top_k: int = 10                      # candidates verified per frame (the first top_k of the localizer's)
+    matcher: str = "matmul"              # matmul (one BLAS product per frame for all candidates) or bf (cv2.BFMatcher per pair)
+    ratio: float = 0.8                   # Lowe ratio test on RootSIFT distances
+    min_matches: int = 12                # fewer ratio-test matches: the pair is not verified (no RANSAC)
+    ransac: str = "usac_fast"            # cv2.findEssentialMat method: usac_fast, usac_default, usac_magsac or ransac
+    ransac_threshold_px: float = 1.0     # RANSAC inlier threshold (pixels at 256x144)
+    ransac_confidence: float = 0.999     # RANSAC confidence
+    ransac_max_iters: int = 500          # RANSAC iteration cap
+    min_inliers: int = 20                # a candidate with at least this many essential-matrix inliers is verified
+    min_inlier_ratio: float = 0.3        # ... and at least this share of its matches
+    max_yaw_deg: float = 60.0            # a relative yaw beyond this is not believed (the pair is not verified)
+    static_flow_px: float = 0.7          # median match displacement below this: the same view (yaw 0, no bearing)
+    min_parallax_px: float = 1.5         # median rotation-compensated displacement below this: no bearing
+    stop_after_verified: int = 0         # stop verifying a frame's candidates after this many verified (0: verify all)
+    cluster_radius_m: float = 3.0        # verified candidates within this of the best one refine its pose
+    prior_weight: float = 30.0           # weight (in inliers) of the prior at the best verified candidate's position
+    max_shift_m: float = 2.0             # a refined position further than this from that candidate is not used
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    verify: VerifySection = field(default_factory=VerifySection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    local_features: LocalFeatureSection = field(default_factory=LocalFeatureSection)
+
+
+CONFIG_CLASSES = {"pf": PFConfig, "smoother": SmootherConfig, "fixedlag": SmootherConfig, "ukf": UKFConfig,
+                  "verify": VerifyConfig}
+CONFIG_FILES = {"pf": "pf.toml", "smoother": "smoother.toml", "fixedlag": "smoother.toml", "ukf": "ukf.toml",
+                "verify": "verify.toml"}
 CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("smoother", "association"): ("em", "max-mixture"),
-           ("fixedlag", "method"): ("incremental", "batch")}
+           ("fixedlag", "method"): ("incremental", "batch"),
+           ("verify", "matcher"): ("matmul", "bf"),
+           ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac")}
 
 
 def _check_value(path, key: str, tp, value):
@@ -280,6 +335,45 @@ def _validate(cfg, path) -> None:
                 bad(f"ukf.{k}", "must be positive")
 
 
+def _validate_verify(cfg, path) -> None:
+    """Range checks of the verification config."""
+    def bad(key, rule):
+        raise ConfigError(f"{path}: key {key!r} {rule}")
+    v, c, lf = cfg.verify, cfg.camera, cfg.local_features
+    for k in ("top_k", "min_matches", "ransac_max_iters"):
+        if getattr(v, k) < 1:
+            bad(f"verify.{k}", "must be at least 1")
+    if v.min_matches < 5:
+        bad("verify.min_matches", "must be at least 5 (the essential matrix needs 5 points)")
+    for k in ("ransac_threshold_px", "cluster_radius_m", "max_shift_m", "prior_weight", "max_yaw_deg"):
+        if not getattr(v, k) > 0:
+            bad(f"verify.{k}", "must be positive")
+    for k in ("ratio", "ransac_confidence"):
+        if not 0 < getattr(v, k) < 1:
+            bad(f"verify.{k}", "must lie in (0, 1)")
+    if not 0 <= v.min_inlier_ratio <= 1:
+        bad("verify.min_inlier_ratio", "must lie in [0, 1]")
+    for k in ("min_inliers", "stop_after_verified"):
+        if getattr(v, k) < 0:
+            bad(f"verify.{k}", "must be non-negative")
+    for k in ("static_flow_px", "min_parallax_px"):
+        if getattr(v, k) < 0:
+            bad(f"verify.{k}", "must be non-negative")
+    if not 0 < c.focal_px < 1e5:
+        bad("camera.focal_px", "must be positive")
+    for k in ("yaw_sign", "lateral_sign"):
+        if getattr(c, k) not in (-1, 1):
+            bad(f"camera.{k}", "must be -1 or 1")
+    if c.calibration_pairs < 10:
+        bad("camera.calibration_pairs", "must be at least 10")
+    if not 0 < c.focal_min_px < c.focal_max_px:
+        bad("camera.focal_min_px/focal_max_px", "must satisfy 0 < focal_min_px < focal_max_px")
+    if lf.max_keypoints < 8:
+        bad("local_features.max_keypoints", "must be at least 8")
+    if not lf.contrast_threshold > 0:
+        bad("local_features.contrast_threshold", "must be positive")
+
+
 def config_class(tracker: str):
     try:
         return CONFIG_CLASSES[tracker]
@@ -299,7 +393,10 @@ def default_config_path(tracker: str) -> Path:
 def parse_config(tracker: str, data: dict, path: str | Path = "<config>"):
     cls = config_class(tracker)
     cfg = _build(cls, data, path)
-    _validate(cfg, path)
+    if cls is VerifyConfig:
+        _validate_verify(cfg, path)
+    else:
+        _validate(cfg, path)
     return cfg
 
 

@@ -12,6 +12,17 @@ fast. Candidates are sorted best first (rank 0 = the localizer's own estimate).
   external file with covariance columns); None for retrieval.
 * ``ref_index``: optional index of the reference frame each candidate came from.
 * ``source``: provenance, e.g. ``"retrieval:effnet-lite0-<hash>"``.
+* ``evidence``: optional :class:`GeometricEvidence` of the geometric verification
+  (:mod:`carttrack.geometry.verification`); None when the candidates were not verified.
+
+After verification the candidates themselves change, so that every consumer (a
+tracker, ``best()``, a CSV) sees the verified measurement without reading anything
+else: verified candidates come first (most essential-matrix inliers first), their
+headings are the reference heading corrected by the measured relative yaw, and where
+at least two verified references agree, candidate 0 is the pose refined from their
+bearings (``evidence.refined``); candidates that did not verify keep their appearance
+order and their reference pose. A frame whose candidates all fail verification (too
+few matches, no parallax, a failed RANSAC) keeps its appearance-only candidates.
 
 A :class:`Trajectory` is one pose per frame with an optional covariance: what a
 tracker returns.
@@ -36,6 +47,37 @@ class FrameCandidates:
 
 
 @dataclass(frozen=True)
+class GeometricEvidence:
+    """What the images say about each candidate beyond appearance (all arrays over the
+    same (N, K) candidates as the :class:`Measurements` that holds them).
+
+    * ``inliers`` (N, K) int: RANSAC inliers of the essential matrix between the query
+      frame and the candidate's reference image (0: not verified, or not tried);
+    * ``verified`` (N, K) bool: the candidate passed verification (enough inliers, a
+      believable relative yaw); its heading is corrected by that yaw;
+    * ``refined`` (N,) bool: candidate 0 is the pose refined from the bearings of >= 2
+      verified references (position by intersecting them, heading the inlier-weighted
+      mean of their corrected headings), not a reference pose;
+    * ``refined_cov`` (N, 3, 3): covariance of that refined pose in (x_m, y_m,
+      heading_rad), from the spread of the bearing lines and headings; an identity
+      matrix where ``refined`` is False (never NaN).
+    """
+
+    inliers: np.ndarray
+    verified: np.ndarray
+    refined: np.ndarray
+    refined_cov: np.ndarray
+
+    def check(self, n: int, k: int) -> None:
+        for nm, shape in (("inliers", (n, k)), ("verified", (n, k)), ("refined", (n,)), ("refined_cov", (n, 3, 3))):
+            if getattr(self, nm).shape != shape:
+                raise ValueError(f"evidence.{nm} has shape {getattr(self, nm).shape}, expected {shape}")
+
+    def top(self, k: int) -> "GeometricEvidence":
+        return GeometricEvidence(self.inliers[:, :k], self.verified[:, :k], self.refined, self.refined_cov)
+
+
+@dataclass(frozen=True)
 class Measurements:
     names: tuple[str, ...]
     t_s: np.ndarray           # (N,)
@@ -46,6 +88,7 @@ class Measurements:
     cov: np.ndarray | None = None        # (N, K, 3, 3)
     ref_index: np.ndarray | None = None  # (N, K) int
     source: str = ""
+    evidence: GeometricEvidence | None = None
 
     def __post_init__(self):
         n = len(self.names)
@@ -61,6 +104,8 @@ class Measurements:
                 raise ValueError(f"{nm} has shape {getattr(self, nm).shape}, expected ({n}, {k})")
         if self.cov is not None and self.cov.shape != (n, k, 3, 3):
             raise ValueError(f"cov has shape {self.cov.shape}, expected ({n}, {k}, 3, 3)")
+        if self.evidence is not None:
+            self.evidence.check(n, k)
         if n and not self.valid[:, 0].all():
             raise ValueError("every frame needs at least one candidate (valid[:, 0] must be True)")
 
@@ -80,7 +125,8 @@ class Measurements:
         k = min(k, self.k)
         return Measurements(self.names, self.t_s, self.pos_m[:, :k], self.heading_rad[:, :k], self.score[:, :k],
                             self.valid[:, :k], None if self.cov is None else self.cov[:, :k],
-                            None if self.ref_index is None else self.ref_index[:, :k], self.source)
+                            None if self.ref_index is None else self.ref_index[:, :k], self.source,
+                            None if self.evidence is None else self.evidence.top(k))
 
     def best(self) -> "Trajectory":
         """The rank-0 candidate of every frame: the localizer's own per-frame estimate."""

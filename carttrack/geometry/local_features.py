@@ -1,0 +1,167 @@
+"""Local features (keypoints + descriptors) per image, cached per image set.
+
+One local-feature cache per image serves every geometric consumer: the verification of
+retrieval candidates (:mod:`carttrack.geometry.verification`) and, later, the visual
+odometry between consecutive frames.
+
+The default detector is OpenCV SIFT capped at ``max_keypoints`` per image (the
+strongest by response), its descriptors stored as uint8 (OpenCV's SIFT descriptor
+entries are integers in 0..255 held in float32, so the cast loses nothing), with
+RootSIFT (L1-normalise, square root) applied at matching time when configured.
+
+Cache layout, like the global features of :mod:`carttrack.features`:
+``CACHE/local_features/<detector>-<params hash>/<images hash>.npz`` holding ``names``,
+``offsets`` (M + 1,), ``keypoints_px`` (P, 2) float32 and ``descriptors`` (P, 128)
+uint8; content-keyed by every image's name and bytes, written atomically, reused.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..config import LocalFeatureSection
+from ..cache import atomic_save_npz, hash_files, load_npz, stable_hash
+from ..errors import DataError
+from ..features import IMAGE_SIZE_WH
+
+log = logging.getLogger(__name__)
+
+DESCRIPTOR_DIM = 128
+
+
+@dataclass(frozen=True)
+class LocalFeatureSet:
+    """The local features of a list of images, packed: image i owns rows
+    ``offsets[i]:offsets[i+1]`` of ``keypoints_px`` and ``descriptors``."""
+
+    names: tuple[str, ...]
+    offsets: np.ndarray        # (M + 1,) int64
+    keypoints_px: np.ndarray   # (P, 2) float32, pixel coordinates at the config's size_wh
+    descriptors: np.ndarray    # (P, 128) uint8
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def get(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return self.keypoints_px[a:b], self.descriptors[a:b]
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.offsets.nbytes + self.keypoints_px.nbytes + self.descriptors.nbytes)
+
+    @classmethod
+    def concatenate(cls, sets: Sequence["LocalFeatureSet"]) -> "LocalFeatureSet":
+        if not sets:
+            return cls((), np.zeros(1, np.int64), np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.uint8))
+        offs, base = [np.zeros(1, np.int64)], 0
+        for s in sets:
+            offs.append(s.offsets[1:] + base)
+            base += int(s.offsets[-1])
+        return cls(tuple(n for s in sets for n in s.names), np.concatenate(offs),
+                   np.concatenate([s.keypoints_px for s in sets]), np.concatenate([s.descriptors for s in sets]))
+
+
+class SiftExtractor:
+    """OpenCV SIFT on grey images, capped at the strongest ``max_keypoints``."""
+
+    name = "sift"
+
+    def __init__(self, cfg: LocalFeatureSection = LocalFeatureSection(), size_wh=IMAGE_SIZE_WH):
+        self.cfg = cfg
+        self.size_wh = (int(size_wh[0]), int(size_wh[1]))
+        self._sift = cv2.SIFT_create(nfeatures=cfg.max_keypoints, contrastThreshold=cfg.contrast_threshold)
+
+    @property
+    def params(self) -> dict:
+        return {"detector": "sift", **asdict(self.cfg), "size_wh": list(self.size_wh), "v": 1}
+
+    def detect(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoints (n, 2) float32 and uint8 descriptors (n, 128) of a uint8 grey image."""
+        kps, desc = self._sift.detectAndCompute(grey, None)
+        if desc is None or not kps:
+            return np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.uint8)
+        if len(kps) > self.cfg.max_keypoints:  # nfeatures may keep ties beyond the cap
+            order = np.argsort([-k.response for k in kps], kind="stable")[:self.cfg.max_keypoints]
+            kps = [kps[i] for i in order]
+            desc = desc[order]
+        pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+        return pts, np.clip(np.rint(desc), 0, 255).astype(np.uint8)
+
+    def read_grey(self, path: Path, name: str | None = None) -> np.ndarray:
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise DataError(path, "image is missing or does not decode", frame=name or Path(path).name)
+        if (img.shape[1], img.shape[0]) != self.size_wh:
+            img = cv2.resize(img, self.size_wh, interpolation=cv2.INTER_AREA)
+        return img
+
+    def extract(self, image_paths: Sequence[Path], names: Sequence[str], progress: bool = False) -> LocalFeatureSet:
+        from tqdm.auto import tqdm
+        pts, descs, offs = [], [], [0]
+        for p, n in tqdm(list(zip(image_paths, names)), desc="local features", unit="img", disable=not progress,
+                         leave=False):
+            k, d = self.detect(self.read_grey(p, n))
+            pts.append(k)
+            descs.append(d)
+            offs.append(offs[-1] + len(k))
+        return LocalFeatureSet(tuple(names), np.asarray(offs, np.int64),
+                               np.concatenate(pts) if pts else np.zeros((0, 2), np.float32),
+                               np.concatenate(descs) if descs else np.zeros((0, DESCRIPTOR_DIM), np.uint8))
+
+
+class LocalFeatureStore:
+    """Local features computed once per (detector params, image set), cached on disk
+    (``cache_dir`` None: computed, never stored) and memoised in memory per set."""
+
+    def __init__(self, extractor: SiftExtractor | None = None, cache_dir: Path | None = None, progress: bool = False):
+        self.extractor = extractor or SiftExtractor()
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.progress = progress
+        self._memo: dict[str, LocalFeatureSet] = {}
+
+    def folder(self) -> Path:
+        return self.cache_dir / "local_features" / f"{self.extractor.name}-{stable_hash(self.extractor.params)}"
+
+    def key(self, image_paths: Sequence[Path], names: Sequence[str]) -> str:
+        missing = [(n, p) for n, p in zip(names, image_paths) if not Path(p).is_file()]
+        if missing:
+            raise DataError(missing[0][1], "image is missing", frame=missing[0][0])
+        return hash_files(image_paths, list(names))
+
+    def features(self, image_paths: Sequence[Path], names: Sequence[str]) -> LocalFeatureSet:
+        names = list(names)
+        key = self.key(image_paths, names)
+        if key in self._memo:
+            return self._memo[key]
+        path = self.folder() / f"{key}.npz" if self.cache_dir is not None else None
+        out = None
+        if path is not None and path.is_file():
+            try:
+                z = load_npz(path)
+                if list(z["names"]) == names:
+                    out = LocalFeatureSet(tuple(names), z["offsets"], z["keypoints_px"], z["descriptors"])
+                    log.info("local features from cache %s", path)
+            except (OSError, ValueError, KeyError):
+                log.warning("unreadable cache entry %s: recomputing", path)
+        if out is None:
+            out = self.extractor.extract(list(image_paths), names, progress=self.progress)
+            if path is not None:
+                atomic_save_npz(path, names=np.array(names), offsets=out.offsets, keypoints_px=out.keypoints_px,
+                                descriptors=out.descriptors)
+                log.info("local features written to %s", path)
+        self._memo[key] = out
+        return out
+
+    def video_features(self, video) -> LocalFeatureSet:
+        return self.features(video.image_paths, video.names)
+
+    def videos_features(self, videos) -> LocalFeatureSet:
+        """The features of several videos, concatenated in order (the order of a
+        retrieval index built from the same list)."""
+        return LocalFeatureSet.concatenate([self.video_features(v) for v in videos])
