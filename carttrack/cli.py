@@ -47,6 +47,18 @@ def _common(p: argparse.ArgumentParser, data: bool = True) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
+    p.add_argument("--no-verify", action="store_true",
+                   help="no geometric verification of the retrieval candidates (on by default for the "
+                        "retrieval localizers cnn, fisher, triplet, posenet-nn)")
+    p.add_argument("--verify-config", type=Path, default=None,
+                   help="verification / camera / local-feature config TOML (default: configs/verify.toml's values)")
+    if compare:
+        p.add_argument("--compare-verify", action="store_true",
+                       help="evaluate the retrieval localizers both with and without verification in one run "
+                            "(verified methods are named LOCALIZER+verify[+TRACKER])")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .localizers.registry import LOCALIZER_NAMES
     from .trackers import TRACKER_NAMES
@@ -66,6 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plot", action="store_true", help="no plot, even on the synthetic store")
     p.add_argument("--synthetic-size", choices=("small", "default"), default="default",
                    help="size of the built-in synthetic store used when no dataset is given")
+    _verify_args(p)
     _common(p)
 
     p = sub.add_parser("evaluate", help="leave-one-video-out over the labelled videos")
@@ -77,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=_positive_int, default=10)
     p.add_argument("--config-dir", type=Path, default=None, help="folder of TRACKER.toml configs")
     p.add_argument("--no-plots", action="store_true")
+    _verify_args(p, compare=True)
     _common(p)
 
     p = sub.add_parser("smooth", help="track the per-frame predictions of any localizer (a CSV)")
@@ -139,10 +153,15 @@ def cmd_run(args) -> int:
     print(f"data: {origin}")
     cache = args.cache or default_cache_dir()
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
-                    progress=not args.no_progress)
+                    progress=not args.no_progress, verify=False if args.no_verify else None,
+                    verify_config=args.verify_config)
     out = args.out or Path(f"trajectory_{args.video}.csv")
     write_trajectory(out, res.trajectory)
+    ev = res.measurements.evidence
+    verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "
+                f"candidate, {100 * ev.refined.mean():.1f}% refined from bearings)")
     print(f"video {args.video}: {len(res.trajectory)} frames, localizer={args.localizer} tracker={args.tracker}, "
+          f"verification {verified}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)}")
     truth = res.video
     if not truth.labelled and synth is not None:
@@ -188,8 +207,12 @@ def cmd_evaluate(args) -> int:
             videos = [int(v) for v in args.videos.split(",")]
         except ValueError:
             raise CarttrackError(f"--videos must be comma-separated numbers, got {args.videos!r}") from None
+    if args.compare_verify and args.no_verify:
+        raise CarttrackError("--compare-verify and --no-verify exclude each other")
+    verify = "both" if args.compare_verify else (False if args.no_verify else None)
     ev = evaluate_lovo(ds, locs, trks, args.k, args.cache or default_cache_dir(), args.seed, videos,
-                       args.config_dir, progress=not args.no_progress)
+                       args.config_dir, progress=not args.no_progress, verify=verify,
+                       verify_config=args.verify_config)
     baseline = f"{locs[0]}+tc" if "tc" in trks else None
     header = (f"# carttrack evaluate\n\n- command: `carttrack {' '.join(sys.argv[1:])}`\n- data: {origin}\n"
               f"- machine: {platform.node()} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()})\n"

@@ -59,6 +59,9 @@ class MeasurementConfig:
     inlier_margin_slope: float = 0.0     # d logit / d (top - last candidate's score), centred at 0.05 (used when not calibrated)
     inlier_window_slope: float = 0.0     # d logit / d trailing mean of the top score (used when not calibrated)
     inlier_window_margin_slope: float = 0.0    # d logit / d trailing mean of the margin (used when not calibrated)
+    inlier_evidence_slope: float = 0.0   # d logit / d log(1 + most essential-matrix inliers), verified input (used when not calibrated)
+    inlier_gain: float = 0.0             # candidate weight logit per log(1 + its inliers), verified input (used when not calibrated)
+    refined_logit: float = 0.0           # candidate weight logit of a pose refined from bearings (used when not calibrated)
     score_window: int = 7                # frames of the trailing means (causal)
     heading_outlier_prob: float = 0.1    # P(a right-place candidate faces another way) (used when not calibrated)
     cov_scale: float = 1.0               # multiplies a localizer's own covariance (used when not calibrated)
@@ -176,7 +179,7 @@ class CameraSection:
     lateral_sign: int = -1               # floor bearing = heading + lateral_sign * camera bearing (used when not calibrated)
     calibration_pairs: int = 300         # frame pairs (1 to 4 frames apart) sampled for the calibration
     focal_min_px: float = 90.0           # focal lengths searched by the calibration
-    focal_max_px: float = 240.0
+    focal_max_px: float = 240.0          # (upper end)
 
 
 @dataclass(frozen=True)

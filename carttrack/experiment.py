@@ -22,7 +22,7 @@ from .data import Dataset
 from .evaluation import frame_errors, lovo_folds, stats_from_errors
 from .localizers.registry import make_localizer
 from .measurement import Trajectory
-from .pipeline import store_context
+from .pipeline import make_geometry, store_context, verify_default
 from .pose import lower_bound_errors, lower_bound_rows
 from .trackers import make_tracker
 
@@ -98,16 +98,35 @@ def fit_and_localize(lname: str, video, refs, *, with_tc: bool, k: int = 10, cac
     return out
 
 
+def verify_modes(localizer: str, verify) -> tuple[bool, ...]:
+    """The verification settings a localizer is evaluated with: ``verify`` None (on for
+    the retrieval localizers), True, False, or ``"both"`` (verified and not, compared in
+    one run; retrieval localizers only)."""
+    if verify == "both":
+        return (False, True) if verify_default(localizer, None) else (False,)
+    return (verify_default(localizer, verify),)
+
+
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool = True,
-                  localize_fold=None) -> Evaluation:
+                  localize_fold=None, verify=None, verify_config: Path | None = None,
+                  geometry=None) -> Evaluation:
     """``calibrate=False`` gives the trackers no calibration pairs: they use their config's
     default measurement scales (cheap for localizers that must be retrained per pair).
 
     ``localize_fold(lname, video, refs, with_tc=...) -> FoldLocalization`` replaces the
-    default fit-and-localize step (e.g. to read measurements cached by a benchmark)."""
+    default fit-and-localize step (e.g. to read measurements cached by a benchmark).
+
+    ``verify`` (see :func:`verify_modes`): geometric verification of the retrieval
+    candidates, of the query's and of every calibration pair's, with the camera
+    calibrated on the fold's reference videos; ``verify_config`` its TOML, or a ready
+    ``geometry`` (:class:`carttrack.geometry.service.GeometricVerification`, shared, so
+    its timings can be read afterwards). With ``"both"`` the verified methods are named
+    ``LOCALIZER+verify[+TRACKER]``."""
     ev = Evaluation()
+    if geometry is None and any(any(verify_modes(lname, verify)) for lname in localizers):
+        geometry = make_geometry(cache_dir, verify_config, progress, seed)
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
@@ -123,26 +142,33 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                                         progress=progress)
             else:
                 fold = localize_fold(lname, video, refs, with_tc=with_tc)
-            ctx = None
-            for tname in trackers:
-                if tname == "tc":
-                    traj, secs = fold.tc.best(), fold.tc_seconds
-                elif tname == "none":
-                    traj, secs = fold.meas.best(), fold.seconds
-                else:
-                    if ctx is None:
-                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrate, progress=progress)
-                    cfg = Path(config_dir) / f"{tname}.toml" if config_dir is not None else None
-                    ctx.config_path = cfg if cfg is not None and cfg.is_file() else None
-                    tracker = make_tracker(tname, ctx)
-                    t0 = time.perf_counter()
-                    traj = tracker.track(fold.meas)
-                    secs = time.perf_counter() - t0
-                pe, oe = frame_errors(traj, video)
-                r = MethodResult(method_name(lname, tname), video.video_id, pe, oe, secs, traj)
-                ev.results.append(r)
-                log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
-                         pe.mean(), oe.mean(), r.fps)
+            for verified in verify_modes(lname, verify):
+                label = f"{lname}+verify" if verified and verify == "both" else lname
+                meas, tc = fold.meas, fold.tc
+                if verified:
+                    meas = geometry.verify(meas, video, refs)
+                    tc = geometry.verify(tc, video, refs) if tc is not None else None
+                ctx = None
+                for tname in trackers:
+                    if tname == "tc":
+                        traj, secs = tc.best(), fold.tc_seconds
+                    elif tname == "none":
+                        traj, secs = meas.best(), fold.seconds
+                    else:
+                        if ctx is None:
+                            ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrate,
+                                                progress=progress, geometry=geometry if verified else None)
+                        cfg = Path(config_dir) / f"{tname}.toml" if config_dir is not None else None
+                        ctx.config_path = cfg if cfg is not None and cfg.is_file() else None
+                        tracker = make_tracker(tname, ctx)
+                        t0 = time.perf_counter()
+                        traj = tracker.track(meas)
+                        secs = time.perf_counter() - t0
+                    pe, oe = frame_errors(traj, video)
+                    r = MethodResult(method_name(label, tname), video.video_id, pe, oe, secs, traj)
+                    ev.results.append(r)
+                    log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
+                             pe.mean(), oe.mean(), r.fps)
     return ev
 
 

@@ -61,6 +61,12 @@ class PinholeCamera:
         cx, cy = self.principal_px
         return np.array([[self.focal_px, 0.0, cx], [0.0, self.focal_px, cy], [0.0, 0.0, 1.0]])
 
+    @property
+    def inverse_matrix(self) -> np.ndarray:
+        cx, cy = self.principal_px
+        f = self.focal_px
+        return np.array([[1.0 / f, 0.0, -cx / f], [0.0, 1.0 / f, -cy / f], [0.0, 0.0, 1.0]])
+
     def scaled(self, size_wh: tuple[int, int]) -> "PinholeCamera":
         """The same camera for images resized to ``size_wh`` (square pixels: the focal
         length scales with the width, the principal point with each axis)."""

@@ -81,17 +81,17 @@ def root_sift(desc: np.ndarray) -> np.ndarray:
 
 def ratio_matches(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
     """Lowe's ratio test on a (n_q, n_r) cosine-similarity matrix of unit descriptors
-    (distance^2 = 2 - 2 sim): indices (query, reference) of the matches kept."""
+    (distance^2 = 2 - 2 sim): indices (query, reference) of the matches kept. The
+    matrix is overwritten."""
     if sim.shape[0] == 0 or sim.shape[1] < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    top2 = np.argpartition(-sim, 1, axis=1)[:, :2]
-    s2 = np.take_along_axis(sim, top2, axis=1)
-    first = np.argmax(s2, axis=1)
-    best = top2[np.arange(len(top2)), first]
-    d1 = np.sqrt(np.maximum(2.0 - 2.0 * s2.max(axis=1), 0.0))
-    d2 = np.sqrt(np.maximum(2.0 - 2.0 * s2.min(axis=1), 0.0))
-    keep = d1 < ratio * d2
-    return np.nonzero(keep)[0], best[keep]
+    rows = np.arange(sim.shape[0])
+    best = np.argmax(sim, axis=1)
+    s1 = sim[rows, best]
+    sim[rows, best] = -np.inf
+    s2 = np.max(sim, axis=1)
+    keep = np.maximum(2.0 - 2.0 * s1, 0.0) < ratio * ratio * np.maximum(2.0 - 2.0 * s2, 0.0)
+    return rows[keep], best[keep]
 
 
 def bf_matches(dq: np.ndarray, dr: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
@@ -125,19 +125,25 @@ def two_view(pts_r: np.ndarray, pts_q: np.ndarray, camera: PinholeCamera, cfg: V
     if E is None or mask is None or E.shape[0] < 3 or not np.all(np.isfinite(E)):
         return PairGeometry.failed(n, RANSAC_FAILED)
     E = E[:3]
-    try:
-        _, R, t, mask2 = cv2.recoverPose(E, pts_r, pts_q, K, mask=mask.copy())
-    except cv2.error:
-        return PairGeometry.failed(n, RANSAC_FAILED)
     inl = mask.ravel() > 0
     n_in = int(inl.sum())
-    if n_in < 5 or not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+    if n_in < 5:
+        return PairGeometry.failed(n, RANSAC_FAILED)
+    # R, t come from decomposing E; the points only pick the solution with the points in
+    # front of both cameras, so a spread subset of the inliers (at most 50) picks the same
+    sel = np.nonzero(inl)[0]
+    sel = sel[np.linspace(0, len(sel) - 1, min(len(sel), 50)).astype(int)]
+    try:
+        _, R, t, _ = cv2.recoverPose(E, pts_r[sel], pts_q[sel], K)
+    except cv2.error:
+        return PairGeometry.failed(n, RANSAC_FAILED)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         return PairGeometry.failed(n, RANSAC_FAILED)
     yaw = raw_yaw_rad(R)
     if abs(yaw) > np.radians(cfg.max_yaw_deg):
         return PairGeometry(n, n_in, 0.0, 0.0, False, False, YAW_TOO_LARGE)
     # parallax: displacement left once the rotation is undone (infinite homography K R K^-1)
-    H = K @ R @ np.linalg.inv(K)
+    H = K @ R @ camera.inverse_matrix
     pr = np.column_stack([pts_r[inl], np.ones(n_in)]) @ H.T
     z = pr[:, 2]
     ok = np.abs(z) > 1e-9

@@ -12,9 +12,11 @@ over
 
 * retrieval (no covariance): the inlier position std ``sigma_pos_m``, heading std
   ``sigma_heading_rad`` and ``heading_outlier_prob``, the softmax ``temperature``
-  over similarities, the ``rank_decay`` and the logistic outlier model
-  (``inlier_logit`` and its slopes in the top similarity, the top-K margin and their
-  trailing means);
+  over similarities, the ``rank_decay``, for geometrically verified measurements the
+  weight logits of the inlier count (``inlier_gain``) and of a refined pose
+  (``refined_logit``), and the logistic outlier model (``inlier_logit`` and its slopes
+  in the top similarity, the top-K margin, their trailing means and the verified
+  inlier count);
 * a localizer with its own covariance: ``cov_scale`` (how much to inflate it) and the
   same weight / outlier parameters.
 
@@ -34,7 +36,8 @@ from scipy.optimize import minimize
 from ..angles import wrap_rad
 from ..config import MeasurementConfig
 from ..measurement import Measurements
-from .measurement_models import LOG2PI, MeasurementModel, _log_sigmoid, _log_softmax, inlier_features
+from .measurement_models import (LOG2PI, N_LOGIT_FEATURES, MeasurementModel, _log_sigmoid, _log_softmax,
+                                 candidate_logit_features, inlier_features)
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +51,9 @@ def _key(pairs, cfg: MeasurementConfig, area_m2: float) -> str:
     h = hashlib.sha1()
     h.update(repr((sorted(asdict(cfg).items()), round(float(area_m2), 6))).encode())
     for meas, video in pairs:
-        for a in (meas.pos_m, meas.heading_rad, meas.score, meas.valid, meas.cov, video.pos_m, video.heading_rad):
+        ev = meas.evidence
+        for a in (meas.pos_m, meas.heading_rad, meas.score, meas.valid, meas.cov, video.pos_m, video.heading_rad,
+                  None if ev is None else ev.inliers, None if ev is None else ev.refined):
             if a is not None:
                 h.update(np.ascontiguousarray(a).tobytes())
         h.update(b"|")
@@ -56,7 +61,7 @@ def _key(pairs, cfg: MeasurementConfig, area_m2: float) -> str:
 
 
 def _gather(pairs, top_k: int, window: int):
-    d2, dh2, score, valid, res, inv, feats = [], [], [], [], [], [], []
+    d2, dh2, score, valid, res, inv, feats, lfeats = [], [], [], [], [], [], [], []
     have_cov = None
     sources = set()
     for meas, video in pairs:
@@ -72,6 +77,7 @@ def _gather(pairs, top_k: int, window: int):
             raise ValueError("calibration mixes measurements with and without covariance")
         sources.add(m.source)
         feats.append(inlier_features(m, window))
+        lfeats.append(candidate_logit_features(m))
         dp = m.pos_m - video.pos_m[:, None, :]
         dh = wrap_rad(m.heading_rad - video.heading_rad[:, None])
         d2.append(np.sum(dp * dp, axis=-1))
@@ -96,7 +102,7 @@ def _gather(pairs, top_k: int, window: int):
         return np.concatenate(out)
 
     g = dict(d2=pad(d2, 0.0), dh2=pad(dh2, 0.0), score=pad(score, -np.inf), valid=pad(valid, False),
-             feats=np.concatenate(feats), have_cov=bool(have_cov), sources=sorted(sources))
+             feats=np.concatenate(feats), lfeats=pad(lfeats, 0.0), have_cov=bool(have_cov), sources=sorted(sources))
     if have_cov:
         r = pad(res, 0.0)
         iv = pad(inv, 0.0)
@@ -105,7 +111,7 @@ def _gather(pairs, top_k: int, window: int):
     n = len(g["d2"])
     if n > MAX_FRAMES:
         idx = np.linspace(0, n - 1, MAX_FRAMES).round().astype(int)
-        for key in ("d2", "dh2", "score", "valid", "maha", "logdet", "feats"):
+        for key in ("d2", "dh2", "score", "valid", "maha", "logdet", "feats", "lfeats"):
             if key in g:
                 g[key] = g[key][idx]
     return g
@@ -114,18 +120,20 @@ def _gather(pairs, top_k: int, window: int):
 def _mixture_nll(g, log_floor_density):
     """The negative mean log-likelihood of the ground truth and its exact gradient.
 
-    ``nll(comp, dcomp, log_tau, rho, a0, slopes)``: ``comp`` (N, K) is log p(gt | c_k)
+    ``nll(comp, dcomp, log_tau, rho, a0, slopes, beta)``: ``comp`` (N, K) is log p(gt | c_k)
     and ``dcomp`` its derivatives (list of (N, K)) w.r.t. the component parameters;
-    returns (value, gradient over [component params, log_tau, rho, a0, slopes])."""
+    ``beta`` the weights of the per-candidate logit features (inlier gain, refined
+    logit); returns (value, gradient over [component params, log_tau, rho, a0, slopes, beta])."""
     valid = g["valid"]
     s = np.nan_to_num(np.where(valid, g["score"], 0.0), neginf=0.0, posinf=0.0)
     feats = g["feats"] * FEATURE_SCALE  # slopes are optimised in units of 1/FEATURE_SCALE (better conditioned)
     rank = np.broadcast_to(np.arange(valid.shape[1])[None, :], valid.shape)
+    lf = g["lfeats"]
     n = len(s)
 
-    def nll(comp, dcomp, log_tau, rho, a0, slopes):
+    def nll(comp, dcomp, log_tau, rho, a0, slopes, beta):
         tau = np.exp(log_tau)
-        lw = _log_softmax(s / tau - rho * rank, valid)
+        lw = _log_softmax(s / tau - rho * rank + lf @ np.asarray(beta, float), valid)
         c = np.where(valid, lw + comp, -np.inf)
         m = c.max(axis=1)
         e = np.exp(c - m[:, None])
@@ -144,6 +152,7 @@ def _mixture_nll(g, log_floor_density):
         grad = [-np.sum(qr * d) / n for d in dcomp]
         grad += [-np.sum(dlogit * (-s / tau)) / n, -np.sum(dlogit * (-rank)) / n, -np.sum(da) / n]
         grad += list(-(feats.T @ da) / n)
+        grad += list(-np.einsum("nk,nkm->m", dlogit, lf) / n)
         return -np.mean(ll), np.array(grad)
 
     return nll
@@ -151,7 +160,17 @@ def _mixture_nll(g, log_floor_density):
 
 def _slopes(x) -> dict:
     return dict(zip(("inlier_logit_slope", "inlier_margin_slope", "inlier_window_slope",
-                     "inlier_window_margin_slope"), (float(v) * FEATURE_SCALE for v in x)))
+                     "inlier_window_margin_slope", "inlier_evidence_slope"), (float(v) * FEATURE_SCALE for v in x)))
+
+
+N_SLOPES = 5
+
+
+def _beta(x) -> dict:
+    return dict(zip(("inlier_gain", "refined_logit"), (float(v) for v in x)))
+
+
+BETA_BOUNDS = [(0.0, 5.0), (-5.0, 5.0)]
 
 
 def fit_measurement_model(pairs: list[tuple[Measurements, object]], cfg: MeasurementConfig,
@@ -179,8 +198,11 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
         return base.with_(info={"calibrated": False, "reason": "too few labelled calibration frames"})
     lfd = base.log_floor_density
     slopes0 = [v / FEATURE_SCALE for v in (cfg.inlier_logit_slope, cfg.inlier_margin_slope,
-                                           cfg.inlier_window_slope, cfg.inlier_window_margin_slope)]
-    slope_bounds = [(-200.0 / FEATURE_SCALE, 200.0 / FEATURE_SCALE)] * 4
+                                           cfg.inlier_window_slope, cfg.inlier_window_margin_slope,
+                                           cfg.inlier_evidence_slope)]
+    slope_bounds = [(-200.0 / FEATURE_SCALE, 200.0 / FEATURE_SCALE)] * N_SLOPES
+    beta0 = [cfg.inlier_gain, cfg.refined_logit]
+    assert len(beta0) == N_LOGIT_FEATURES
     mix = _mixture_nll(g, lfd)
     lsp_lo = np.log(cfg.min_sigma_pos_m)
     lsh_lo = np.log(np.radians(cfg.min_sigma_heading_deg))
@@ -199,22 +221,22 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
             hv = np.exp(lvm - lh)                # share of the von Mises part of the heading density
             v = np.exp(lvm) / (1.0 - eps)        # the von Mises density itself
             dcomp = [zp - 2.0, hv * (zh - 1.0), eps * (1 - eps) * (1.0 / (2 * np.pi) - v) / np.exp(lh)]
-            val, gr = mix(lpos + lh, dcomp, ltau, rho, a0, th[6:])
+            val, gr = mix(lpos + lh, dcomp, ltau, rho, a0, th[6:6 + N_SLOPES], th[6 + N_SLOPES:])
             # reorder: dcomp gave [lsp, lsh, le]; parameters are [lsp, lsh, ltau, rho, le, a0, slopes]
             return val, np.concatenate([gr[:2], gr[3:5], gr[2:3], gr[5:]])
 
         e0 = min(max(cfg.heading_outlier_prob, 1e-3), 0.5)
         x0 = [np.log(cfg.sigma_pos_m), np.log(np.radians(cfg.sigma_heading_deg)), np.log(cfg.temperature),
-              cfg.rank_decay, np.log(e0 / (1 - e0)), cfg.inlier_logit, *slopes0]
+              cfg.rank_decay, np.log(e0 / (1 - e0)), cfg.inlier_logit, *slopes0, *beta0]
         bounds = [(lsp_lo, np.log(5.0)), (lsh_lo, np.log(np.pi / 2)), (np.log(1e-3), np.log(10.0)),
-                  (0.0, 3.0), (np.log(1e-3 / (1 - 1e-3)), 0.0), (-6.0, 8.0)] + slope_bounds
+                  (0.0, 3.0), (np.log(1e-3 / (1 - 1e-3)), 0.0), (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
         x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
         r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
         lsp, lsh, ltau, rho, le, a0 = r.x[:6]
         model = base.with_(sigma_pos_m=float(np.exp(lsp)), sigma_heading_rad=float(np.exp(lsh)),
                            temperature=float(np.exp(ltau)), rank_decay=float(rho),
                            heading_outlier_prob=float(1 / (1 + np.exp(-le))), inlier_logit=float(a0),
-                           **_slopes(r.x[6:]), calibrated=True)
+                           **_slopes(r.x[6:6 + N_SLOPES]), **_beta(r.x[6 + N_SLOPES:]), calibrated=True)
     else:
         maha, logdet = g["maha"], g["logdet"]
 
@@ -222,15 +244,17 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
             lal, ltau, rho, a0 = th[:4]
             z = maha * np.exp(-lal)
             comp = -0.5 * (z + 3 * LOG2PI + logdet + 3 * lal)
-            return mix(comp, [0.5 * z - 1.5], ltau, rho, a0, th[4:])
+            return mix(comp, [0.5 * z - 1.5], ltau, rho, a0, th[4:4 + N_SLOPES], th[4 + N_SLOPES:])
 
-        x0 = [np.log(cfg.cov_scale), np.log(cfg.temperature), cfg.rank_decay, cfg.inlier_logit, *slopes0]
-        bounds = [(np.log(1e-2), np.log(1e3)), (np.log(1e-3), np.log(10.0)), (0.0, 3.0), (-6.0, 8.0)] + slope_bounds
+        x0 = [np.log(cfg.cov_scale), np.log(cfg.temperature), cfg.rank_decay, cfg.inlier_logit, *slopes0, *beta0]
+        bounds = [(np.log(1e-2), np.log(1e3)), (np.log(1e-3), np.log(10.0)), (0.0, 3.0),
+                  (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
         x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
         r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
         lal, ltau, rho, a0 = r.x[:4]
         model = base.with_(cov_scale=float(np.exp(lal)), temperature=float(np.exp(ltau)), rank_decay=float(rho),
-                           inlier_logit=float(a0), **_slopes(r.x[4:]), calibrated=True)
+                           inlier_logit=float(a0), **_slopes(r.x[4:4 + N_SLOPES]), **_beta(r.x[4 + N_SLOPES:]),
+                           calibrated=True)
     info = {"calibrated": True, "frames": int(len(g["d2"])), "pairs": len(pairs), "nll": float(r.fun),
             "sources": g["sources"], "converged": bool(r.success)}
     log.info("calibrated measurement model on %d frames: %s", info["frames"],

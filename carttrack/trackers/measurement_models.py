@@ -4,16 +4,20 @@ For a state ``s = (x, y, heading)`` and a frame with candidates ``c_k`` (k = 0..
 
     p(z | s) = pi_in * sum_k w_k N(s; c_k, Sigma_k) + (1 - pi_in) * f_floor
 
-* ``w_k = softmax_k(score_k / temperature - rank_decay * k)`` over the valid candidates:
-  a candidate's share of the inlier mass grows with its similarity and falls with its
-  rank;
+* ``w_k = softmax_k(score_k / temperature - rank_decay * k + inlier_gain * log(1 + n_k)
+  + refined_logit * [k is a refined pose])`` over the valid candidates: a candidate's
+  share of the inlier mass grows with its similarity and its essential-matrix inlier
+  count ``n_k`` (geometric verification, ``Measurements.evidence``; 0 without it) and
+  falls with its rank; a pose refined from several verified references' bearings
+  (``evidence.refined``) gets a logit of its own;
 * ``pi_in = max(sigmoid(inlier_logit + slopes . features), min_inlier_prob)``: the
   probability that some candidate is right, a logistic function of the frame's top
   similarity ``score_0``,
   its margin over the last candidate ``score_0 - score_{K-1}`` (a peaked top-K is a
   confident match; a flat one is a guess), and the trailing means of both over the
-  last ``score_window`` frames (a stretch of weak matches is a failing stretch): see
-  :func:`inlier_features`. The logistic is fitted on the reference videos; the lower
+  last ``score_window`` frames (a stretch of weak matches is a failing stretch), and,
+  for verified measurements, ``log(1 + max_k n_k)`` (a frame with a geometrically
+  verified candidate is rarely wrong): see :func:`inlier_features`. The logistic is fitted on the reference videos; the lower
   bound (applied when tracking, not in the fit) keeps it from dismissing a query's
   right candidates outright where the query's conditions differ from every
   calibration pair's (e.g. a direction of travel only one reference video drove);
@@ -54,6 +58,8 @@ from ..measurement import Measurements
 LOG2PI = float(np.log(2 * np.pi))
 SCORE_CENTRE = 0.9
 MARGIN_CENTRE = 0.05
+EVIDENCE_CENTRE = 3.0  # log(1 + inliers) of about 20 inliers
+N_LOGIT_FEATURES = 2   # per-candidate logit features: log(1 + inliers), refined pose
 
 
 def _trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
@@ -63,9 +69,31 @@ def _trailing_mean(x: np.ndarray, window: int) -> np.ndarray:
     return (c[n] - c[lo]) / (n - lo)
 
 
+def candidate_logit_features(meas: Measurements) -> np.ndarray:
+    """(N, K, 2) per-candidate features of the mixture weights' logits: ``log(1 + n_k)``
+    of the inlier count and 1 for a refined pose (zeros without verification)."""
+    out = np.zeros(meas.valid.shape + (N_LOGIT_FEATURES,))
+    ev = meas.evidence
+    if ev is not None and len(meas):
+        out[..., 0] = np.log1p(np.maximum(ev.inliers, 0))
+        out[:, 0, 1] = ev.refined
+        out[~meas.valid] = 0.0
+    return out
+
+
+def evidence_feature(meas: Measurements) -> np.ndarray:
+    """(N,) ``log(1 + max_k n_k) - EVIDENCE_CENTRE`` over the valid candidates; 0 when the
+    measurements carry no geometric evidence."""
+    if meas.evidence is None or not len(meas):
+        return np.zeros(len(meas))
+    inl = np.where(meas.valid, meas.evidence.inliers, 0)
+    return np.log1p(np.maximum(inl.max(axis=1), 0)) - EVIDENCE_CENTRE
+
+
 def inlier_features(meas: Measurements, window: int) -> np.ndarray:
-    """(N, 4) centred features of the inlier logistic: top score, margin (top minus
-    last valid candidate), and their causal means over the last ``window`` frames."""
+    """(N, 5) centred features of the inlier logistic: top score, margin (top minus
+    last valid candidate), their causal means over the last ``window`` frames, and the
+    geometric evidence (:func:`evidence_feature`)."""
     valid = meas.valid
     s = np.nan_to_num(np.where(valid, meas.score, 0.0), neginf=0.0, posinf=0.0)
     top = s[:, 0] if len(s) else np.zeros(0)
@@ -73,7 +101,7 @@ def inlier_features(meas: Measurements, window: int) -> np.ndarray:
     margin = top - last
     return np.column_stack([top - SCORE_CENTRE, margin - MARGIN_CENTRE,
                             _trailing_mean(top, window) - SCORE_CENTRE,
-                            _trailing_mean(margin, window) - MARGIN_CENTRE])
+                            _trailing_mean(margin, window) - MARGIN_CENTRE, evidence_feature(meas)])
 
 
 def _log_softmax(logits: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -121,6 +149,9 @@ class MeasurementModel:
     inlier_margin_slope: float = 0.0
     inlier_window_slope: float = 0.0
     inlier_window_margin_slope: float = 0.0
+    inlier_evidence_slope: float = 0.0
+    inlier_gain: float = 0.0
+    refined_logit: float = 0.0
     score_window: int = 7
     heading_outlier_prob: float = 0.1
     cov_scale: float = 1.0
@@ -139,7 +170,8 @@ class MeasurementModel:
     def from_config(cls, cfg: MeasurementConfig, area_m2: float) -> "MeasurementModel":
         return cls(cfg.sigma_pos_m, float(np.radians(cfg.sigma_heading_deg)), cfg.temperature, cfg.rank_decay,
                    cfg.inlier_logit, cfg.inlier_logit_slope, cfg.inlier_margin_slope, cfg.inlier_window_slope,
-                   cfg.inlier_window_margin_slope, cfg.score_window, cfg.heading_outlier_prob, cfg.cov_scale,
+                   cfg.inlier_window_margin_slope, cfg.inlier_evidence_slope, cfg.inlier_gain, cfg.refined_logit,
+                   cfg.score_window, cfg.heading_outlier_prob, cfg.cov_scale,
                    float(-np.log(max(area_m2, 1.0) * 2 * np.pi)), cfg.likelihood_power, cfg.novelty_min,
                    cfg.novelty_window, cfg.top_k, cfg.min_sigma_pos_m, float(np.radians(cfg.min_sigma_heading_deg)),
                    cfg.min_inlier_prob)
@@ -157,7 +189,10 @@ class MeasurementModel:
         valid = meas.valid
         rank = np.arange(meas.k)[None, :]
         s = np.nan_to_num(np.where(valid, meas.score, 0.0), neginf=0.0, posinf=0.0)
-        lw = _log_softmax(s / self.temperature - self.rank_decay * rank, valid)
+        logits = s / self.temperature - self.rank_decay * rank
+        if meas.evidence is not None:
+            logits = logits + candidate_logit_features(meas) @ self.logit_weights
+        lw = _log_softmax(logits, valid)
         a = self.inlier_logit + inlier_features(meas, self.score_window) @ self.slopes
         if self.min_inlier_prob > 0.0:  # pi_in >= min_inlier_prob
             a = np.maximum(a, np.log(self.min_inlier_prob / (1.0 - self.min_inlier_prob)))
@@ -166,7 +201,11 @@ class MeasurementModel:
     @property
     def slopes(self) -> np.ndarray:
         return np.array([self.inlier_logit_slope, self.inlier_margin_slope, self.inlier_window_slope,
-                         self.inlier_window_margin_slope])
+                         self.inlier_window_margin_slope, self.inlier_evidence_slope])
+
+    @property
+    def logit_weights(self) -> np.ndarray:
+        return np.array([self.inlier_gain, self.refined_logit])
 
     def frame_power(self, meas: Measurements) -> np.ndarray:
         """Per-frame tempering exponent: ``power * (novelty_min + (1 - novelty_min) * novelty)``."""
