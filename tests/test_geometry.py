@@ -135,7 +135,7 @@ def test_calibration_recovers_focal_and_sign_conventions(mirror):
         v, fs = synthetic_video(vid, cam, pts, desc, mirror=mirror)
         vids.append(v)
         sets[vid] = fs
-    got = calibrate_camera(vids, FakeStore(sets), CameraSection(calibration_pairs=80, focal_px=120.0), VerifySection())
+    got = calibrate_camera(vids, FakeStore(sets), CameraSection(calibration_pairs=40, focal_px=120.0), VerifySection())
     assert got.calibrated
     assert abs(got.focal_px - TRUE_F) <= 5.0, got.info
     want = 1 if mirror else -1
