@@ -67,11 +67,11 @@ def camera_table(geo: GeometricVerification) -> str:
     return "\n".join(rows) + "\n" + grid
 
 
-def verification_stats(ds, geo, cache, k) -> str:
+def verification_stats(ds, geo, cache, k, videos) -> str:
     rows = ["| video | frames | with a verified candidate | refined from bearings | top-1 pos err raw -> verified (m) | "
             "top-1 ori err raw -> verified (deg) | refined frames: pos err raw -> refined (m) |",
             "|---|---|---|---|---|---|---|"]
-    for v in VIDEOS:
+    for v in videos:
         video, refs = ds.video(v), reference_for(ds, v)
         meas = make_localizer("cnn", cache, k=k).fit(refs).localize(video)
         vm = geo.verify(meas, video, refs)
@@ -187,6 +187,8 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timing-frames", type=int, default=300)
+    ap.add_argument("--videos", default=",".join(map(str, VIDEOS)), help="held-out videos (default: all five)")
+    ap.add_argument("--out-name", default="results_geometry.md")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     cache = default_cache_dir()
@@ -197,14 +199,15 @@ def main(argv=None) -> int:
     load0 = os.getloadavg()
     geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
     t0 = time.perf_counter()
-    ev = evaluate_lovo(ds, locs, trackers, args.k, cache, args.seed, videos=list(VIDEOS), verify="both",
+    videos = [int(v) for v in args.videos.split(",")]
+    ev = evaluate_lovo(ds, locs, trackers, args.k, cache, args.seed, videos=videos, verify="both",
                        geometry=geo)
     t_eval = time.perf_counter() - t0
     tm = geo.timing
     t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
     md = (f"# Geometric verification of the retrieval candidates (issue 10)\n\n"
           f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
-          f"- data: {args.data}; leave-one-video-out over videos {','.join(map(str, VIDEOS))}\n"
+          f"- data: {args.data}; leave-one-video-out over videos {','.join(map(str, videos))}\n"
           f"- machine: {machine()}; SHARED with other jobs (load average {load0[0]:.1f} at the start, "
           f"{os.getloadavg()[0]:.1f} at the end, on 2 cores): absolute timings are inflated, compare rows of "
           f"one table\n- date: {started.isoformat(timespec='seconds')}\n"
@@ -225,12 +228,12 @@ def main(argv=None) -> int:
           "\nframes/s: the tracker alone on precomputed measurements.\n"
           "\n## Camera calibration per fold\n\n" + camera_table(geo) +
           "\n## Verification per held-out video (top-1 candidate before and after)\n\n"
-          + verification_stats(ds, geo, cache, args.k) +
+          + verification_stats(ds, geo, cache, args.k, videos) +
           f"\n## Time per frame (first {args.timing_frames} frames of video 6, fresh verifier: no memo, no cache; "
           "references' local features precomputed; 1 OpenCV thread)\n\n" + t_md +
           "\nAccuracy of the top-1 verified candidate on the same frames, per setting:\n\n" + acc_md +
           "\n## Memory and disk of the local features\n\n" + storage(ds, geo))
-    out = atomic_write_text(args.out / "results_geometry.md", md)
+    out = atomic_write_text(args.out / args.out_name, md)
     print(md)
     print(f"written {out}")
     return 0

@@ -156,15 +156,19 @@ def two_view(pts_r: np.ndarray, pts_q: np.ndarray, camera: PinholeCamera, cfg: V
     return PairGeometry(n, n_in, yaw, bearing, True, True, OK)
 
 
+def match_pair(desc_q, desc_r, cfg: VerifySection) -> tuple[np.ndarray, np.ndarray]:
+    """Ratio-test matches (query indices, reference indices) of two images' uint8 SIFT."""
+    dq, dr = root_sift(desc_q), root_sift(desc_r)
+    if cfg.matcher == "bf":
+        return bf_matches(dq, dr, cfg.ratio)
+    return ratio_matches(dq @ dr.T, cfg.ratio)
+
+
 def verify_pair(kp_q, desc_q, kp_r, desc_r, camera: PinholeCamera, cfg: VerifySection) -> PairGeometry:
     """Match a query and a reference image's local features (uint8 SIFT) and verify."""
     if len(kp_q) < cfg.min_matches or len(kp_r) < cfg.min_matches:
         return PairGeometry.failed(0, FEW_MATCHES)
-    dq, dr = root_sift(desc_q), root_sift(desc_r)
-    if cfg.matcher == "bf":
-        iq, ir = bf_matches(dq, dr, cfg.ratio)
-    else:
-        iq, ir = ratio_matches(dq @ dr.T, cfg.ratio)
+    iq, ir = match_pair(desc_q, desc_r, cfg)
     return two_view(kp_r[ir], kp_q[iq], camera, cfg)
 
 
@@ -328,10 +332,15 @@ class Verifier:
                             PairGeometry.failed(0, FEW_MATCHES)
                         self.timing["match_s"] += t1 - t0
                         self.timing["geometry_s"] += time.perf_counter() - t1
+                    elif len(kq) < cfg.min_matches or len(kr) < cfg.min_matches:
+                        g = PairGeometry.failed(0, FEW_MATCHES)
                     else:
                         t0 = time.perf_counter()
-                        g = verify_pair(kq, dq_raw, kr, dr_raw, self.camera, cfg)
-                        self.timing["geometry_s"] += time.perf_counter() - t0
+                        iq, ir = match_pair(dq_raw, dr_raw, cfg)
+                        t1 = time.perf_counter()
+                        g = two_view(kr[ir], kq[iq], self.camera, cfg)
+                        self.timing["match_s"] += t1 - t0
+                        self.timing["geometry_s"] += time.perf_counter() - t1
                     self.timing["pairs"] += 1
                     self._memo[mk] = g
                 tab.set(i, j, g)

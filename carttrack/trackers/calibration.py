@@ -18,7 +18,11 @@ over
   in the top similarity, the top-K margin, their trailing means and the verified
   inlier count);
 * a localizer with its own covariance: ``cov_scale`` (how much to inflate it) and the
-  same weight / outlier parameters.
+  same weight / outlier parameters;
+* geometrically verified retrieval (every pair carries ``Measurements.evidence``):
+  Gaussian position and wrapped-heading scales per candidate class (a pose refined
+  from bearings, a verified candidate, an unverified one) instead of the single
+  scale and heading tail, and the same weight / outlier parameters.
 
 ``f_floor`` (the walkable area from the map prior) and ``likelihood_power`` (a
 tracking choice, not a per-frame property) are not fitted.
@@ -37,7 +41,7 @@ from ..angles import wrap_rad
 from ..config import MeasurementConfig
 from ..measurement import Measurements
 from .measurement_models import (LOG2PI, N_LOGIT_FEATURES, MeasurementModel, _log_sigmoid, _log_softmax,
-                                 candidate_logit_features, inlier_features)
+                                 candidate_classes, candidate_logit_features, inlier_features)
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +65,8 @@ def _key(pairs, cfg: MeasurementConfig, area_m2: float) -> str:
 
 
 def _gather(pairs, top_k: int, window: int):
-    d2, dh2, score, valid, res, inv, feats, lfeats = [], [], [], [], [], [], [], []
+    d2, dh2, score, valid, res, inv, feats, lfeats, classes, dhw2 = [], [], [], [], [], [], [], [], [], []
+    have_evidence = True
     have_cov = None
     sources = set()
     for meas, video in pairs:
@@ -78,10 +83,13 @@ def _gather(pairs, top_k: int, window: int):
         sources.add(m.source)
         feats.append(inlier_features(m, window))
         lfeats.append(candidate_logit_features(m))
+        classes.append(candidate_classes(m))
+        have_evidence &= m.evidence is not None
         dp = m.pos_m - video.pos_m[:, None, :]
         dh = wrap_rad(m.heading_rad - video.heading_rad[:, None])
         d2.append(np.sum(dp * dp, axis=-1))
         dh2.append(2.0 * (1.0 - np.cos(dh)) if not hc else dh * dh)  # von Mises chord for retrieval
+        dhw2.append(dh * dh)
         score.append(np.where(m.valid, m.score, -np.inf))
         valid.append(m.valid)
         if hc:
@@ -102,7 +110,8 @@ def _gather(pairs, top_k: int, window: int):
         return np.concatenate(out)
 
     g = dict(d2=pad(d2, 0.0), dh2=pad(dh2, 0.0), score=pad(score, -np.inf), valid=pad(valid, False),
-             feats=np.concatenate(feats), lfeats=pad(lfeats, 0.0), have_cov=bool(have_cov), sources=sorted(sources))
+             feats=np.concatenate(feats), lfeats=pad(lfeats, 0.0), have_cov=bool(have_cov), sources=sorted(sources),
+             classes=pad(classes, 2), dhw2=pad(dhw2, 0.0), have_evidence=bool(have_evidence and not have_cov))
     if have_cov:
         r = pad(res, 0.0)
         iv = pad(inv, 0.0)
@@ -111,7 +120,7 @@ def _gather(pairs, top_k: int, window: int):
     n = len(g["d2"])
     if n > MAX_FRAMES:
         idx = np.linspace(0, n - 1, MAX_FRAMES).round().astype(int)
-        for key in ("d2", "dh2", "score", "valid", "maha", "logdet", "feats", "lfeats"):
+        for key in ("d2", "dh2", "score", "valid", "maha", "logdet", "feats", "lfeats", "classes", "dhw2"):
             if key in g:
                 g[key] = g[key][idx]
     return g
@@ -206,7 +215,9 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
     mix = _mixture_nll(g, lfd)
     lsp_lo = np.log(cfg.min_sigma_pos_m)
     lsh_lo = np.log(np.radians(cfg.min_sigma_heading_deg))
-    if not g["have_cov"]:
+    if g["have_evidence"]:
+        model, r = _fit_classes(g, cfg, base, mix, slopes0, slope_bounds, beta0, lsp_lo, lsh_lo)
+    elif not g["have_cov"]:
         d2, dh2 = g["d2"], g["dh2"]
 
         def f(th):
@@ -255,8 +266,43 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
         model = base.with_(cov_scale=float(np.exp(lal)), temperature=float(np.exp(ltau)), rank_decay=float(rho),
                            inlier_logit=float(a0), **_slopes(r.x[4:4 + N_SLOPES]), **_beta(r.x[4 + N_SLOPES:]),
                            calibrated=True)
-    info = {"calibrated": True, "frames": int(len(g["d2"])), "pairs": len(pairs), "nll": float(r.fun),
+    info = {"calibrated": True, "frames": int(len(g["d2"])), "evidence_scales": g["have_evidence"], "pairs": len(pairs), "nll": float(r.fun),
             "sources": g["sources"], "converged": bool(r.success)}
     log.info("calibrated measurement model on %d frames: %s", info["frames"],
              {k: round(v, 4) if isinstance(v, float) else v for k, v in model.params().items()})
     return model.with_(info=info)
+
+
+def _fit_classes(g, cfg: MeasurementConfig, base: MeasurementModel, mix, slopes0, slope_bounds, beta0, lsp_lo,
+                 lsh_lo):
+    """Verified retrieval: Gaussian position / wrapped-heading scales per candidate class
+    (0 refined, 1 verified, 2 unverified) and the weight / outlier parameters."""
+    d2, dh2, cls = g["d2"], g["dhw2"], g["classes"]
+    masks = [cls == c for c in range(3)]
+
+    def f(th):
+        ls = th[:6]  # (lsp, lsh) per class
+        lsp = np.choose(cls, ls[0::2])
+        lsh = np.choose(cls, ls[1::2])
+        zp = d2 * np.exp(-2 * lsp)
+        zh = dh2 * np.exp(-2 * lsh)
+        comp = -0.5 * (zp + zh) - (LOG2PI + 2 * lsp) - 0.5 * LOG2PI - lsh
+        dcomp = []
+        for m in masks:
+            dcomp += [np.where(m, zp - 2.0, 0.0), np.where(m, zh - 1.0, 0.0)]
+        return mix(comp, dcomp, th[6], th[7], th[8], th[9:9 + N_SLOPES], th[9 + N_SLOPES:])
+
+    sp0, sh0 = np.log(cfg.sigma_pos_m), np.log(np.radians(cfg.sigma_heading_deg))
+    x0 = [np.log(0.2), np.log(np.radians(2.0)), np.log(0.3), np.log(np.radians(3.0)), sp0, sh0,
+          np.log(cfg.temperature), cfg.rank_decay, cfg.inlier_logit, *slopes0, *beta0]
+    sb = [(lsp_lo, np.log(5.0)), (lsh_lo, np.log(np.pi))] * 3
+    bounds = sb + [(np.log(1e-3), np.log(10.0)), (0.0, 3.0), (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
+    x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
+    r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
+    e = np.exp(r.x[:6])
+    model = base.with_(sigma_pos_refined_m=float(e[0]), sigma_heading_refined_rad=float(e[1]),
+                       sigma_pos_m=float(e[2]), sigma_heading_rad=float(e[3]), sigma_pos_unverified_m=float(e[4]),
+                       sigma_heading_unverified_rad=float(e[5]), temperature=float(np.exp(r.x[6])),
+                       rank_decay=float(r.x[7]), inlier_logit=float(r.x[8]), **_slopes(r.x[9:9 + N_SLOPES]),
+                       **_beta(r.x[9 + N_SLOPES:]), evidence_scales=True, calibrated=True)
+    return model, r

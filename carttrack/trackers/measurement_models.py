@@ -33,6 +33,14 @@ For a state ``s = (x, y, heading)`` and a frame with candidates ``c_k`` (k = 0..
   store, so that one confident match in the wrong aisle costs the true track at most
   a bounded factor ``(1 - pi_in) f_floor / p(z | s)`` and cannot capture it.
 
+Verified retrieval (``Measurements.evidence``, calibrated with evidence): the
+candidates fall into three classes with scales of their own, ``Sigma_k =
+diag(sigma_pos_c^2, sigma_pos_c^2, sigma_heading_c^2)`` for c = a pose refined from
+bearings, a verified candidate (``sigma_pos_m``, ``sigma_heading_rad``) or an
+unverified one (typically far wider in heading: a reference image that could not be
+matched says little about the direction the query faces), all Gaussian in the wrapped
+heading residual (the covariance path of :class:`FrameTerms`).
+
 For retrieval the heading has a heavy tail of its own: ``N(heading)`` above is
 ``(1 - heading_outlier_prob) vonMises + heading_outlier_prob / (2 pi)``, because a
 reference can be in the right place yet face another way (no reference passed
@@ -79,6 +87,17 @@ def candidate_logit_features(meas: Measurements) -> np.ndarray:
         out[:, 0, 1] = ev.refined
         out[~meas.valid] = 0.0
     return out
+
+
+def candidate_classes(meas: Measurements) -> np.ndarray:
+    """(N, K) int: 0 a pose refined from bearings (candidate 0 where ``evidence.refined``),
+    1 a verified candidate, 2 any other (all 2 without evidence)."""
+    c = np.full(meas.valid.shape, 2, np.int64)
+    ev = meas.evidence
+    if ev is not None and len(meas):
+        c[ev.verified] = 1
+        c[ev.refined, 0] = 0
+    return c
 
 
 def evidence_feature(meas: Measurements) -> np.ndarray:
@@ -163,6 +182,11 @@ class MeasurementModel:
     min_sigma_pos_m: float = 0.15
     min_sigma_heading_rad: float = float(np.radians(2.0))
     min_inlier_prob: float = 0.0
+    sigma_pos_refined_m: float = 0.2
+    sigma_heading_refined_rad: float = float(np.radians(2.0))
+    sigma_pos_unverified_m: float = 0.6
+    sigma_heading_unverified_rad: float = float(np.radians(12.0))
+    evidence_scales: bool = False  # per-class scales of verified measurements (set by the calibration)
     calibrated: bool = False
     info: dict = field(default_factory=dict, compare=False)
 
@@ -198,6 +222,18 @@ class MeasurementModel:
             a = np.maximum(a, np.log(self.min_inlier_prob / (1.0 - self.min_inlier_prob)))
         return lw + _log_sigmoid(a)[:, None], _log_sigmoid(-a)
 
+    def candidate_class(self, meas: Measurements) -> np.ndarray:
+        """(N, K) class of each candidate of verified measurements: 0 refined pose,
+        1 verified, 2 unverified."""
+        return candidate_classes(meas)
+
+    def class_variances(self, meas: Measurements) -> np.ndarray:
+        """(N, K, 3) variances in (x, y, heading) of each candidate by its class."""
+        sp = np.array([self.sigma_pos_refined_m, self.sigma_pos_m, self.sigma_pos_unverified_m])
+        sh = np.array([self.sigma_heading_refined_rad, self.sigma_heading_rad, self.sigma_heading_unverified_rad])
+        c = candidate_classes(meas)
+        return np.stack([sp[c] ** 2, sp[c] ** 2, sh[c] ** 2], axis=-1)
+
     @property
     def slopes(self) -> np.ndarray:
         return np.array([self.inlier_logit_slope, self.inlier_margin_slope, self.inlier_window_slope,
@@ -220,6 +256,13 @@ class MeasurementModel:
         logw, lout = self.log_weights(m)
         logfloor = lout + self.log_floor_density
         power = self.frame_power(m)
+        if m.cov is None and m.evidence is not None and self.evidence_scales:
+            var = self.class_variances(m)  # (N, K, 3)
+            inv = np.zeros(var.shape + (3,))
+            idx = np.arange(3)
+            inv[..., idx, idx] = 1.0 / var
+            return FrameTerms(m.pos_m, m.heading_rad, m.valid, logw, logfloor, power, None, None, 0.0,
+                              inv, -0.5 * (3 * LOG2PI + np.log(var).sum(axis=-1)))
         if m.cov is None:
             sp2 = self.sigma_pos_m ** 2
             sh2 = self.sigma_heading_rad ** 2
