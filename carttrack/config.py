@@ -13,6 +13,11 @@ file (its ``[fixedlag]`` section).
 Sections: ``[motion]`` (the cart's motion model), ``[measurement]`` (the measurement
 likelihood and its calibration), ``[map]`` (the store map prior), and one section per
 tracker: ``[pf]``, ``[smoother]``, ``[fixedlag]``, ``[ukf]``.
+
+The geometric verification of retrieval candidates has a config of its own,
+``configs/verify.toml`` (``load_config("verify", path)``, :class:`VerifyConfig`):
+``[verify]`` (matching, RANSAC, thresholds, pose refinement), ``[camera]`` (the pinhole
+camera and its calibration) and ``[local_features]`` (SIFT; these keys key the cache).
 """
 from __future__ import annotations
 
