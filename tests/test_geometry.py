@@ -283,3 +283,28 @@ def test_verify_config_file_mirrors_defaults_and_is_strict(tmp_path):
     bad.write_text("[verify]\nransac = \"magic\"\n")
     with pytest.raises(ConfigError, match="ransac"):
         load_config("verify", bad)
+
+
+def test_cli_verification_on_by_default_and_off_with_flag(tmp_path, tiny_dataset, capsys):
+    from carttrack.cli import main
+    common = ["--data", str(tiny_dataset), "--tracker", "none", "--cache", str(tmp_path / "c"), "--no-progress"]
+    assert main(["run", "1", "--out", str(tmp_path / "a.csv"), *common]) == 0
+    on = capsys.readouterr().out
+    assert "verification on (" in on
+    assert (tmp_path / "c" / "local_features").is_dir()
+    assert main(["run", "1", "--out", str(tmp_path / "b.csv"), "--no-verify", *common]) == 0
+    assert "verification off" in capsys.readouterr().out
+    assert main(["run", "1", "--out", str(tmp_path / "c.csv"), "--localizer", "cnn", "--verify-config",
+                 str(tmp_path / "missing.toml"), *common]) == 2
+    assert "missing.toml" in capsys.readouterr().err
+
+
+def test_evaluate_compares_verified_and_not_in_one_run(tmp_path, tiny_dataset):
+    from carttrack.data import load_dataset
+    from carttrack.experiment import evaluate_lovo
+    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "pf"], k=3, cache_dir=tmp_path / "c",
+                       videos=[1], verify="both")
+    assert set(ev.methods) == {"cnn", "cnn+pf", "cnn+verify", "cnn+verify+pf"}
+    for m in ev.methods:
+        r = ev.get(m, 1)
+        assert np.all(np.isfinite(r.pe)) and np.all(np.isfinite(r.oe))
