@@ -12,7 +12,7 @@ import csv
 import io
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -107,6 +107,12 @@ def verify_modes(localizer: str, verify) -> tuple[bool, ...]:
     return (verify_default(localizer, verify),)
 
 
+def verified_fold(fold: FoldLocalization, geometry, video, refs) -> FoldLocalization:
+    """The fold's measurements (and temporal-constraint ones) geometrically verified."""
+    return replace(fold, meas=geometry.verify(fold.meas, video, refs),
+                   tc=None if fold.tc is None else geometry.verify(fold.tc, video, refs))
+
+
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool = True,
@@ -125,7 +131,8 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     its timings can be read afterwards). With ``"both"`` the verified methods are named
     ``LOCALIZER+verify[+TRACKER]``."""
     ev = Evaluation()
-    if geometry is None and any(any(verify_modes(lname, verify)) for lname in localizers):
+    runs = [(lname, v) for lname in localizers for v in verify_modes(lname, verify)]
+    if geometry is None and any(v for _, v in runs):
         geometry = make_geometry(cache_dir, verify_config, progress, seed)
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
@@ -135,40 +142,41 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
         for a, (pe, oe) in lb.items():
             old = ev.lower_bound.get(a)
             ev.lower_bound[a] = (pe, oe) if old is None else (np.concatenate([old[0], pe]), np.concatenate([old[1], oe]))
-        for lname in localizers:
+        folds = {}
+        for lname, verified in runs:
             with_tc = "tc" in trackers
-            if localize_fold is None:
+            if lname in folds:  # the same fold localization, verified this time
+                fold = folds[lname]
+            elif localize_fold is None:
                 fold = fit_and_localize(lname, video, refs, with_tc=with_tc, k=k, cache_dir=cache_dir, seed=seed,
                                         progress=progress)
             else:
                 fold = localize_fold(lname, video, refs, with_tc=with_tc)
-            for verified in verify_modes(lname, verify):
-                label = f"{lname}+verify" if verified and verify == "both" else lname
-                meas, tc = fold.meas, fold.tc
-                if verified:
-                    meas = geometry.verify(meas, video, refs)
-                    tc = geometry.verify(tc, video, refs) if tc is not None else None
-                ctx = None
-                for tname in trackers:
-                    if tname == "tc":
-                        traj, secs = tc.best(), fold.tc_seconds
-                    elif tname == "none":
-                        traj, secs = meas.best(), fold.seconds
-                    else:
-                        if ctx is None:
-                            ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrate,
-                                                progress=progress, geometry=geometry if verified else None)
-                        cfg = Path(config_dir) / f"{tname}.toml" if config_dir is not None else None
-                        ctx.config_path = cfg if cfg is not None and cfg.is_file() else None
-                        tracker = make_tracker(tname, ctx)
-                        t0 = time.perf_counter()
-                        traj = tracker.track(meas)
-                        secs = time.perf_counter() - t0
-                    pe, oe = frame_errors(traj, video)
-                    r = MethodResult(method_name(label, tname), video.video_id, pe, oe, secs, traj)
-                    ev.results.append(r)
-                    log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
-                             pe.mean(), oe.mean(), r.fps)
+            folds[lname] = fold
+            if verified:
+                fold = verified_fold(fold, geometry, video, refs)
+            label = f"{lname}+verify" if verified and verify == "both" else lname
+            ctx = None
+            for tname in trackers:
+                if tname == "tc":
+                    traj, secs = fold.tc.best(), fold.tc_seconds
+                elif tname == "none":
+                    traj, secs = fold.meas.best(), fold.seconds
+                else:
+                    if ctx is None:
+                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrate, progress=progress,
+                                            geometry=geometry if verified else None)
+                    cfg = Path(config_dir) / f"{tname}.toml" if config_dir is not None else None
+                    ctx.config_path = cfg if cfg is not None and cfg.is_file() else None
+                    tracker = make_tracker(tname, ctx)
+                    t0 = time.perf_counter()
+                    traj = tracker.track(fold.meas)
+                    secs = time.perf_counter() - t0
+                pe, oe = frame_errors(traj, video)
+                r = MethodResult(method_name(label, tname), video.video_id, pe, oe, secs, traj)
+                ev.results.append(r)
+                log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
+                         pe.mean(), oe.mean(), r.fps)
     return ev
 
 
