@@ -308,3 +308,19 @@ def test_evaluate_compares_verified_and_not_in_one_run(tmp_path, tiny_dataset):
     for m in ev.methods:
         r = ev.get(m, 1)
         assert np.all(np.isfinite(r.pe)) and np.all(np.isfinite(r.oe))
+
+
+def test_concatenated_sets_index_like_one_set():
+    rng = np.random.default_rng(0)
+    sets = []
+    for n in (3, 0, 2):
+        counts = rng.integers(0, 5, n)
+        offs = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        sets.append(LocalFeatureSet(tuple(f"{len(sets)}_{i}" for i in range(n)), offs,
+                                    rng.random((offs[-1], 2)).astype(np.float32),
+                                    rng.integers(0, 255, (offs[-1], 128)).astype(np.uint8)))
+    cat = LocalFeatureSet.concatenate(sets)
+    assert len(cat) == 5 and cat.names == ("0_0", "0_1", "0_2", "2_0", "2_1")
+    assert np.array_equal(cat.get(3)[1], sets[2].get(0)[1]) and np.array_equal(cat.get(2)[0], sets[0].get(2)[0])
+    with pytest.raises(IndexError):
+        cat.get(5)

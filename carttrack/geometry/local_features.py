@@ -56,15 +56,34 @@ class LocalFeatureSet:
         return int(self.offsets.nbytes + self.keypoints_px.nbytes + self.descriptors.nbytes)
 
     @classmethod
-    def concatenate(cls, sets: Sequence["LocalFeatureSet"]) -> "LocalFeatureSet":
-        if not sets:
-            return cls((), np.zeros(1, np.int64), np.zeros((0, 2), np.float32), np.zeros((0, DESCRIPTOR_DIM), np.uint8))
-        offs, base = [np.zeros(1, np.int64)], 0
-        for s in sets:
-            offs.append(s.offsets[1:] + base)
-            base += int(s.offsets[-1])
-        return cls(tuple(n for s in sets for n in s.names), np.concatenate(offs),
-                   np.concatenate([s.keypoints_px for s in sets]), np.concatenate([s.descriptors for s in sets]))
+    def concatenate(cls, sets: Sequence["LocalFeatureSet"]) -> "LocalFeatureSets":
+        """Several sets as one, without copying their arrays."""
+        return LocalFeatureSets(tuple(sets))
+
+
+@dataclass(frozen=True)
+class LocalFeatureSets:
+    """Image sets in order, read as one (``names``, ``get(i)``, ``len``): the reference
+    images of a retrieval index built from the same list of videos, without a copy."""
+
+    sets: tuple[LocalFeatureSet, ...]
+
+    def __post_init__(self):
+        object.__setattr__(self, "_starts", np.cumsum([0] + [len(s) for s in self.sets]))
+        object.__setattr__(self, "names", tuple(n for s in self.sets for n in s.names))
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def get(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        j = int(np.searchsorted(self._starts, i, side="right")) - 1
+        if not 0 <= j < len(self.sets):
+            raise IndexError(i)
+        return self.sets[j].get(i - int(self._starts[j]))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(s.nbytes for s in self.sets)
 
 
 class SiftExtractor:
@@ -161,7 +180,7 @@ class LocalFeatureStore:
     def video_features(self, video) -> LocalFeatureSet:
         return self.features(video.image_paths, video.names)
 
-    def videos_features(self, videos) -> LocalFeatureSet:
+    def videos_features(self, videos) -> "LocalFeatureSets":
         """The features of several videos, concatenated in order (the order of a
         retrieval index built from the same list)."""
         return LocalFeatureSet.concatenate([self.video_features(v) for v in videos])

@@ -44,7 +44,7 @@ from ..cache import atomic_save_npz, load_npz, stable_hash
 from ..config import VerifySection
 from ..measurement import GeometricEvidence, Measurements
 from .camera import PinholeCamera, raw_bearing_rad, raw_yaw_rad
-from .local_features import LocalFeatureSet
+from .local_features import LocalFeatureSet, LocalFeatureSets
 
 log = logging.getLogger(__name__)
 
@@ -273,7 +273,7 @@ class Verifier:
         return {"verify": c, "focal_px": round(self.camera.focal_px, 6), "size_wh": list(self.camera.size_wh),
                 "principal": [round(v, 6) for v in self.camera.principal_px], "features": self.feature_params, "v": 1}
 
-    def pair_table(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet) -> PairTable:
+    def pair_table(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet | LocalFeatureSets) -> PairTable:
         if meas.ref_index is None:
             raise ValueError("verification needs Measurements.ref_index (retrieval candidates)")
         if len(query) != len(meas) or list(query.names) != list(meas.names):
@@ -351,7 +351,7 @@ class Verifier:
             atomic_save_npz(path, **{f: getattr(tab, f) for f in PairTable.FIELDS})
         return tab
 
-    def verify(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet) -> Measurements:
+    def verify(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
         """The verified measurements (see :mod:`carttrack.measurement`)."""
         tab = self.pair_table(meas, query, refs)
         return apply_verification(meas, tab, self.camera, self.cfg)
