@@ -120,7 +120,8 @@ def synthetic_video(vid, cam, pts, desc, n=60, mirror=False, seed=0):
     feats = [project(pts, desc, pos[i], h[i], cam) for i in range(n)]
     offs = np.concatenate([[0], np.cumsum([len(f[0]) for f in feats])])
     names = [f"{vid}L{i:06d}.jpg" for i in range(n)]
-    fs = LocalFeatureSet(tuple(names), offs, np.concatenate([f[0] for f in feats]), np.concatenate([f[1] for f in feats]))
+    fs = LocalFeatureSet(tuple(names), offs, np.concatenate([f[0] for f in feats]),
+                         np.concatenate([f[1] for f in feats]))
     lp = pos * np.array([1.0, -1.0]) if mirror else pos
     lh = -h if mirror else h
     return FakeVideo(vid, names, np.arange(n) / 3.0, lp, wrap_rad(lh)), fs

@@ -78,7 +78,8 @@ def calibrate_camera(videos, store: LocalFeatureStore, cam_cfg: CameraSection, v
     if cache_dir is not None:
         key = stable_hash({"cam": asdict(cam_cfg), "ver": asdict(ver_cfg), "seed": seed,
                            "features": store.extractor.params,
-                           "videos": [[v.video_id, stable_hash(list(v.names)), stable_hash(np.round(v.pos_m, 4).tolist())]
+                           "videos": [[v.video_id, stable_hash(list(v.names)),
+                                       stable_hash(np.round(v.pos_m, 4).tolist())]
                                       for v in videos],
                            "sets": [stable_hash([int(s.offsets[-1]), s.keypoints_px[:50].tolist()]) for s in sets]})
         path = Path(cache_dir) / "camera" / f"{key}.json"

@@ -196,9 +196,11 @@ class PairTable:
             getattr(self, f)[i, k] = getattr(g, f)
 
 
-def verified_mask(table: PairTable, cfg: VerifySection) -> np.ndarray:
-    return (table.yaw_ok & (table.inliers >= cfg.min_inliers)
-            & (table.inliers >= cfg.min_inlier_ratio * np.maximum(table.matches, 1)))
+def verified_mask(table: PairTable | PairGeometry, cfg: VerifySection):
+    """Which pairs verify: a believable yaw, at least ``min_inliers`` inliers and at
+    least ``min_inlier_ratio`` of the matches (arrays for a table, a bool for a pair)."""
+    return (np.asarray(table.yaw_ok) & (np.asarray(table.inliers) >= cfg.min_inliers)
+            & (np.asarray(table.inliers) >= cfg.min_inlier_ratio * np.maximum(table.matches, 1)))
 
 
 @dataclass(frozen=True)
@@ -273,7 +275,8 @@ class Verifier:
         return {"verify": c, "focal_px": round(self.camera.focal_px, 6), "size_wh": list(self.camera.size_wh),
                 "principal": [round(v, 6) for v in self.camera.principal_px], "features": self.feature_params, "v": 1}
 
-    def pair_table(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet | LocalFeatureSets) -> PairTable:
+    def pair_table(self, meas: Measurements, query: LocalFeatureSet,
+                   refs: LocalFeatureSet | LocalFeatureSets) -> PairTable:
         if meas.ref_index is None:
             raise ValueError("verification needs Measurements.ref_index (retrieval candidates)")
         if len(query) != len(meas) or list(query.names) != list(meas.names):
@@ -344,14 +347,14 @@ class Verifier:
                     self.timing["pairs"] += 1
                     self._memo[mk] = g
                 tab.set(i, j, g)
-                if g.yaw_ok and g.inliers >= cfg.min_inliers and g.inliers >= cfg.min_inlier_ratio * max(g.matches, 1):
-                    n_ver += 1
+                n_ver += bool(verified_mask(g, cfg))
             self.timing["frames"] += 1
         if path is not None:
             atomic_save_npz(path, **{f: getattr(tab, f) for f in PairTable.FIELDS})
         return tab
 
-    def verify(self, meas: Measurements, query: LocalFeatureSet, refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
+    def verify(self, meas: Measurements, query: LocalFeatureSet,
+               refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
         """The verified measurements (see :mod:`carttrack.measurement`)."""
         tab = self.pair_table(meas, query, refs)
         return apply_verification(meas, tab, self.camera, self.cfg)
@@ -399,7 +402,8 @@ def apply_verification(meas: Measurements, tab: PairTable, camera: PinholeCamera
         out_ver[i, c:c + m] = ver[i, order]
         valid[i, c:c + m] = True
         if c + m < K1:  # padding repeats the last candidate, marked invalid
-            pos[i, c + m:], head[i, c + m:], score[i, c + m:] = pos[i, c + m - 1], head[i, c + m - 1], score[i, c + m - 1]
+            last = c + m - 1
+            pos[i, c + m:], head[i, c + m:], score[i, c + m:] = pos[i, last], head[i, last], score[i, last]
             ref[i, c + m:] = ref[i, c + m - 1]
     ev = GeometricEvidence(out_inl, out_ver, refined, rcov)
     return Measurements(meas.names, meas.t_s, pos, head, score, valid, None, ref, meas.source + "/verified", ev)

@@ -266,7 +266,8 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
         model = base.with_(cov_scale=float(np.exp(lal)), temperature=float(np.exp(ltau)), rank_decay=float(rho),
                            inlier_logit=float(a0), **_slopes(r.x[4:4 + N_SLOPES]), **_beta(r.x[4 + N_SLOPES:]),
                            calibrated=True)
-    info = {"calibrated": True, "frames": int(len(g["d2"])), "evidence_scales": g["have_evidence"], "pairs": len(pairs), "nll": float(r.fun),
+    info = {"calibrated": True, "frames": int(len(g["d2"])), "evidence_scales": g["have_evidence"],
+            "pairs": len(pairs), "nll": float(r.fun),
             "sources": g["sources"], "converged": bool(r.success)}
     log.info("calibrated measurement model on %d frames: %s", info["frames"],
              {k: round(v, 4) if isinstance(v, float) else v for k, v in model.params().items()})

@@ -17,7 +17,8 @@ For a state ``s = (x, y, heading)`` and a frame with candidates ``c_k`` (k = 0..
   confident match; a flat one is a guess), and the trailing means of both over the
   last ``score_window`` frames (a stretch of weak matches is a failing stretch), and,
   for verified measurements, ``log(1 + max_k n_k)`` (a frame with a geometrically
-  verified candidate is rarely wrong): see :func:`inlier_features`. The logistic is fitted on the reference videos; the lower
+  verified candidate is rarely wrong): see :func:`inlier_features`. The logistic is
+  fitted on the reference videos; the lower
   bound (applied when tracking, not in the fit) keeps it from dismissing a query's
   right candidates outright where the query's conditions differ from every
   calibration pair's (e.g. a direction of travel only one reference video drove);
