@@ -325,3 +325,14 @@ def test_concatenated_sets_index_like_one_set():
     assert np.array_equal(cat.get(3)[1], sets[2].get(0)[1]) and np.array_equal(cat.get(2)[0], sets[0].get(2)[0])
     with pytest.raises(IndexError):
         cat.get(5)
+
+
+def test_cli_evaluate_compare_verify(tmp_path, tiny_dataset, capsys):
+    from carttrack.cli import main
+    common = ["evaluate", "--data", str(tiny_dataset), "--trackers", "none", "--videos", "1", "--k", "3",
+              "--cache", str(tmp_path / "c"), "--no-progress", "--no-plots", "--out-dir", str(tmp_path / "e")]
+    assert main([*common, "--compare-verify"]) == 0
+    out = capsys.readouterr().out
+    assert "| cnn+verify |" in out and "| cnn |" in out
+    assert main([*common, "--compare-verify", "--no-verify"]) == 2
+    assert "exclude each other" in capsys.readouterr().err
