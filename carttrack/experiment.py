@@ -12,7 +12,7 @@ import csv
 import io
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from .data import Dataset
 from .evaluation import frame_errors, lovo_folds, stats_from_errors
 from .localizers.registry import REGRESSION_NAMES, make_localizer
 from .measurement import Trajectory
-from .pipeline import CALIBRATED_LOCALIZERS, store_context
+from .pipeline import CALIBRATED_LOCALIZERS, make_geometry, store_context, verify_default
 from .pose import lower_bound_errors, lower_bound_rows
 from .trackers import make_tracker
 
@@ -136,17 +136,40 @@ def fit_and_localize(lname: str, video, refs, *, with_tc: bool, k: int = 10, cac
     return out
 
 
+def verify_modes(localizer: str, verify) -> tuple[bool, ...]:
+    """The verification settings a localizer is evaluated with: ``verify`` None (on for
+    the retrieval localizers), True, False, or ``"both"`` (verified and not, compared in
+    one run; retrieval localizers only)."""
+    if verify == "both":
+        return (False, True) if verify_default(localizer, None) else (False,)
+    return (verify_default(localizer, verify),)
+
+
+def verified_fold(fold: FoldLocalization, geometry, video, refs) -> FoldLocalization:
+    """The fold's measurements (and temporal-constraint ones) geometrically verified."""
+    return replace(fold, meas=geometry.verify(fold.meas, video, refs),
+                   tc=None if fold.tc is None else geometry.verify(fold.tc, video, refs))
+
+
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
-                  localize_fold=None) -> Evaluation:
+                  localize_fold=None, verify=None, verify_config: Path | None = None,
+                  geometry=None) -> Evaluation:
     """``calibrate``: None = the policy of :func:`calibrates` (the same as ``run``'s); True or
     False forces calibration pairs on or off for every localizer (off: the config's
     default measurement scales). A tracker that does not apply to a localizer (``tc`` on a
     regressor) is skipped up front and listed in ``Evaluation.skipped``.
 
     ``localize_fold(lname, video, refs, with_tc=...) -> FoldLocalization`` replaces the
-    default fit-and-localize step (e.g. to read measurements cached by a benchmark)."""
+    default fit-and-localize step (e.g. to read measurements cached by a benchmark).
+
+    ``verify`` (see :func:`verify_modes`): geometric verification of the retrieval
+    candidates, of the query's and of every calibration pair's, with the camera
+    calibrated on the fold's reference videos; ``verify_config`` its TOML, or a ready
+    ``geometry`` (:class:`carttrack.geometry.service.GeometricVerification`, shared, so
+    its timings can be read afterwards). With ``"both"`` the verified methods are named
+    ``LOCALIZER+verify[+TRACKER]``."""
     ev = Evaluation()
     plan = {}
     for lname in localizers:
@@ -167,6 +190,9 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
             if config_dir is not None:
                 ev.notes.append(f"{tname}: config {cfg}" if cfg is not None else
                                 f"{tname}: defaults (no {CONFIG_FILES[tname]} in {config_dir})")
+    runs = [(lname, v) for lname in localizers for v in verify_modes(lname, verify)]
+    if geometry is None and any(v for _, v in runs):
+        geometry = make_geometry(cache_dir, verify_config, progress, seed)
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
@@ -175,13 +201,20 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
         for a, (pe, oe) in lb.items():
             old = ev.lower_bound.get(a)
             ev.lower_bound[a] = (pe, oe) if old is None else (np.concatenate([old[0], pe]), np.concatenate([old[1], oe]))
-        for lname in localizers:
+        folds = {}
+        for lname, verified in runs:
             with_tc = "tc" in plan[lname]
-            if localize_fold is None:
+            if lname in folds:  # the same fold localization, verified this time
+                fold = folds[lname]
+            elif localize_fold is None:
                 fold = fit_and_localize(lname, video, refs, with_tc=with_tc, k=k, cache_dir=cache_dir, seed=seed,
                                         progress=progress)
             else:
                 fold = localize_fold(lname, video, refs, with_tc=with_tc)
+            folds[lname] = fold
+            if verified:
+                fold = verified_fold(fold, geometry, video, refs)
+            label = f"{lname}+verify" if verified and verify == "both" else lname
             ctx = None
             for tname in plan[lname]:
                 if tname == "tc":
@@ -191,14 +224,14 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                 else:
                     if ctx is None:
                         ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
-                                            progress=progress)
+                                            progress=progress, geometry=geometry if verified else None)
                     ctx.config_path = tracker_config_path(config_dir, tname)
                     tracker = make_tracker(tname, ctx)
                     t0 = time.perf_counter()
                     traj = tracker.track(fold.meas)
                     secs = time.perf_counter() - t0
                 pe, oe = frame_errors(traj, video)
-                r = MethodResult(method_name(lname, tname), video.video_id, pe, oe, secs, traj)
+                r = MethodResult(method_name(label, tname), video.video_id, pe, oe, secs, traj)
                 ev.results.append(r)
                 log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
                          pe.mean(), oe.mean(), r.fps)

@@ -217,7 +217,7 @@ def record_contexts(monkeypatch):
     import carttrack.experiment as ex
     seen = []
 
-    def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False):
+    def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False, geometry=None):
         from carttrack.trackers import StoreContext
         seen.append((lname, calibrate))
         return StoreContext(np.concatenate([r.pos_m for r in refs]), np.concatenate([r.heading_rad for r in refs]),
@@ -230,7 +230,7 @@ def test_tc_on_a_regressor_is_skipped_up_front_and_said(tiny_dataset, record_con
     from carttrack.experiment import evaluate_lovo
     fake = _FakeLocalization()
     ev = evaluate_lovo(load_dataset(tiny_dataset), ["posenet", "cnn"], ["none", "tc", "ukf"], localize_fold=fake,
-                       videos=[1])
+                       videos=[1], verify=False)
     assert ev.methods == ["posenet", "posenet+ukf", "cnn", "cnn+tc", "cnn+ukf"]
     assert ev.skipped == ["posenet+tc: skipped, tc (the 4 m temporal constraint) searches a retrieval index; "
                           "posenet is a regressor"]
@@ -262,13 +262,13 @@ def test_config_dir_fixedlag_reads_smoother_toml(tmp_path, tiny_dataset, record_
     assert tracker_config_path(tmp_path, "fixedlag") == tmp_path / "smoother.toml"
     assert tracker_config_path(tmp_path, "pf") is None and tracker_config_path(None, "pf") is None
     ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag", "pf"], localize_fold=_FakeLocalization(),
-                       videos=[2], config_dir=tmp_path)
+                       videos=[2], config_dir=tmp_path, verify=False)
     assert f"fixedlag: config {tmp_path / 'smoother.toml'}" in ev.notes
     assert f"pf: defaults (no pf.toml in {tmp_path})" in ev.notes
     (tmp_path / "smoother.toml").write_text("[fixedlag]\nlag_s = nan\n")
     fake = _FakeLocalization()
     with pytest.raises(ConfigError, match="fixedlag.lag_s"):
-        evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag"], localize_fold=fake, config_dir=tmp_path)
+        evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag"], localize_fold=fake, config_dir=tmp_path, verify=False)
     assert fake.calls == []  # before any fold
 
 
@@ -371,7 +371,7 @@ def test_lowerbound_and_evaluate_show_the_papers_tables(tmp_path, tiny_dataset, 
     out = capsys.readouterr().out
     assert "d_o[rad]" in out and "paper mean pos" in out and paper.SPLIT_NOTE in out
     assert "17.31" in out  # the paper's alpha = 0.9 orientation error
-    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "tc"], localize_fold=_FakeLocalization())
+    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "tc"], localize_fold=_FakeLocalization(), verify=False)
     md = write_reports(ev, tmp_path / "r", "cnn+tc", plots=False)["markdown"].read_text()
     assert "Table I" in md and "Table II of the paper" in md and paper.SPLIT_NOTE in md
     assert "| 1-NN VGG16 | 0.72 | 7.32 | 0.28 | 3.11 | cnn | 0.000 |" in md  # ours beside the paper's row
