@@ -89,6 +89,7 @@ class PFSection:
     particles: int = 1000                # number of particles
     resample_ess_frac: float = 0.5       # resample (filterpy systematic) when ESS < this * particles
     init_sigma_m: float = 0.5            # spread of the initial particles around the first frame's candidates
+    init_sigma_heading_deg: float = 10.0 # heading spread of the initial particles around those candidates
     init_map_frac: float = 0.1           # share of the initial particles drawn uniformly over the map
     reseed_log_ratio: float = -5.0       # lost: log p(z | particles) - log max_k p(z | candidate k) below this
     reseed_patience_s: float = 2.0       # ... for at least this long (or right after a gap)
@@ -256,7 +257,7 @@ def _validate(cfg, path) -> None:
         for k in ("init_map_frac", "reseed_fraction", "reseed_min_inlier_prob"):
             if not 0 <= getattr(pf, k) <= 1:
                 bad(f"pf.{k}", "must lie in [0, 1]")
-        for k in ("init_sigma_m", "reseed_sigma_m", "reseed_sigma_heading_deg"):
+        for k in ("init_sigma_m", "init_sigma_heading_deg", "reseed_sigma_m", "reseed_sigma_heading_deg"):
             if getattr(pf, k) <= 0:
                 bad(f"pf.{k}", "must be positive")
     sm = getattr(cfg, "smoother", None)

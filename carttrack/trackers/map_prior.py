@@ -68,14 +68,26 @@ class MapPrior:
         return cls(np.array([-1e9, -1e9]), 2e9, np.zeros((1, 1)), 0.0, area, b, True)
 
     def log_prob(self, xy: np.ndarray) -> np.ndarray:
-        """Log-probability ratio of positions (..., 2): 0 on the map, log(floor) off it."""
+        """Log-probability ratio of positions (..., 2): 0 on the map, log(floor) off it
+        (outside the grid, and for non-finite positions)."""
         xy = np.asarray(xy, float)
-        ij = np.floor((xy - self.origin_m) / self.cell_m).astype(np.int64)
+        pad = self._padded()
         nx, ny = self.logp.shape
-        inside = (ij[..., 0] >= 0) & (ij[..., 0] < nx) & (ij[..., 1] >= 0) & (ij[..., 1] < ny)
-        out = np.full(xy.shape[:-1], self.log_floor)
-        out[inside] = self.logp[ij[..., 0][inside], ij[..., 1][inside]]
-        return out
+        ij = np.floor((xy - self.origin_m) / self.cell_m)
+        # outside the grid (and NaN: fmax/fmin drop it) -> the border cell of the padded grid, log(floor)
+        np.fmax(ij, -1.0, out=ij)
+        np.fmin(ij, (nx, ny), out=ij)
+        ij = ij.astype(np.int64)
+        return pad[ij[..., 0] + 1, ij[..., 1] + 1]
+
+    def _padded(self) -> np.ndarray:
+        """logp with a one-cell border of log_floor (cached)."""
+        pad = self.__dict__.get("_pad")
+        if pad is None or pad.shape != (self.logp.shape[0] + 2, self.logp.shape[1] + 2):
+            pad = np.full((self.logp.shape[0] + 2, self.logp.shape[1] + 2), self.log_floor)
+            pad[1:-1, 1:-1] = self.logp
+            self.__dict__["_pad"] = pad
+        return pad
 
     def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Positions (n, 2) drawn uniformly over the walkable cells."""

@@ -53,6 +53,7 @@ from ..measurement import Measurements
 
 LOG2PI = float(np.log(2 * np.pi))
 SCORE_CENTRE = 0.9
+COEF_BLOCK = 512  # frames whose likelihood coefficients FrameTerms.loglik prepares at once
 MARGIN_CENTRE = 0.05
 
 
@@ -254,15 +255,75 @@ class FrameTerms:
             return np.log(e_pos * (self.c_vm * e_h + self.c_unif))
 
     def loglik(self, i: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """Tempered log p(z_i | s) of states (P,)."""
+        """Tempered log p(z_i | s) of states (P,).
+
+        Retrieval: every mixture term is ``exp(F @ W_i)`` with the state features
+        ``F = (dx, dy, dx^2 + dy^2, 1, cos h, sin h)`` (position relative to the frame's
+        first candidate) and per-frame coefficients ``W_i`` (6, 2K) holding, for each
+        candidate, its von Mises term and its heading-outlier term
+        (:meth:`_loglik_coefficients`): one matrix product and one ``exp`` per frame,
+        the particle filter's inner loop."""
         if self.isotropic:
-            e_pos, e_h = self._parts(i, xy, heading)
-            tot = np.sum(e_pos * (self.c_vm * e_h + self.c_unif), axis=1) + self.floor[i]
-            return self.power[i] * np.log(tot)
+            w, o = self._loglik_coefficients(i)
+            f = np.empty((len(xy), 6))
+            d = f[:, :2]
+            np.subtract(xy, o, out=d)
+            np.einsum("pd,pd->p", d, d, out=f[:, 2])
+            f[:, 3] = 1.0
+            np.cos(heading, out=f[:, 4])
+            np.sin(heading, out=f[:, 5])
+            e = f @ w
+            # terms below exp(-700) cannot change the sum (it includes the floor, ~1e-5) but would
+            # send exp down its slow underflow / subnormal path
+            np.maximum(e, -700.0, out=e)
+            np.exp(e, out=e)
+            tot = e @ self._ones(e.shape[1])
+            tot += self.floor[i]
+            with np.errstate(divide="ignore"):
+                np.log(tot, out=tot)
+            tot *= self.power[i]
+            return tot
         c = self._cov_comp(i, xy, heading)
         m = np.maximum(c.max(axis=1), self.logfloor[i])
         tot = m + np.log(np.exp(c - m[:, None]).sum(axis=1) + np.exp(self.logfloor[i] - m))
         return self.power[i] * tot
+
+    def _ones(self, n: int) -> np.ndarray:
+        o = getattr(self, "_ones_vec", None)
+        if o is None or len(o) != n:
+            o = self._ones_vec = np.ones(n)
+        return o
+
+    def _loglik_coefficients(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(W_i (6, 2K), origin_i (2,)) of :meth:`loglik`, computed for blocks of
+        ``COEF_BLOCK`` frames at a time (bounded memory on any length)."""
+        b0 = i - i % COEF_BLOCK
+        blk = getattr(self, "_coef_blk", None)
+        if blk is None or blk[0] != b0:
+            sl = slice(b0, min(b0 + COEF_BLOCK, len(self)))
+            o = self.pos_m[sl, 0]                              # (B, 2): centre on the first candidate
+            c = self.pos_m[sl] - o[:, None, :]                 # (B, K, 2)
+            ok = self.valid[sl]
+            c = np.where(ok[..., None], c, 0.0)
+            s, kap = self.inv_sp2, self.inv_sh2
+            with np.errstate(divide="ignore", invalid="ignore"):
+                a0 = np.where(ok, self.logc_pos[sl] - 0.5 * s * np.einsum("bkd,bkd->bk", c, c), -np.inf)
+                lvm = np.log(self.c_vm) - kap
+                lun = np.log(self.c_unif) if self.c_unif > 0 else -np.inf
+            nb, kk = ok.shape
+            w = np.zeros((nb, 6, 2 * kk))
+            for half in (slice(0, kk), slice(kk, 2 * kk)):
+                w[:, 0, half] = s * c[..., 0]
+                w[:, 1, half] = s * c[..., 1]
+                w[:, 2, half] = -0.5 * s
+            # a large finite negative instead of -inf keeps the product free of 0 * inf
+            w[:, 3, :kk] = np.maximum(a0 + lvm, -1e300)
+            w[:, 3, kk:] = np.maximum(a0 + lun, -1e300)
+            w[:, 4, :kk] = np.where(ok, kap * self.cos_h[sl], 0.0)
+            w[:, 5, :kk] = np.where(ok, kap * self.sin_h[sl], 0.0)
+            blk = (b0, w, o)
+            self._coef_blk = blk
+        return blk[1][i - b0], blk[2][i - b0]
 
     def _one_state(self, xy: np.ndarray, heading: np.ndarray):
         """For one state per frame (N, 2), (N,): the log terms of the mixture (full pose

@@ -59,23 +59,32 @@ def pf_predict(states: np.ndarray, dt: float, cfg: MotionConfig, rng: np.random.
     c, g = split_dt(dt, cfg)
     dt = c + g
     z = rng.standard_normal((p, 5))
-    v = _reflect(states[:, 3] + z[:, 0] * (cfg.speed_sigma_mps_per_sqrt_s * math.sqrt(dt)),
-                 -cfg.reverse_max_mps, cfg.speed_max_mps)
+    v = states[:, 3] + z[:, 0] * (cfg.speed_sigma_mps_per_sqrt_s * math.sqrt(dt))
+    v = _reflect(v, -cfg.reverse_max_mps, cfg.speed_max_mps)
     hs = cfg.heading_sigma_rad_per_sqrt_s * math.sqrt(dt)
     dh = z[:, 1] * math.hypot(hs, cfg.gap_heading_sigma_rad_per_s * g)
     p_spin = 1.0 - math.exp(-cfg.spin_rate_per_s * dt)
     if p_spin > 0:
         spin = rng.random(p) < p_spin
-        dh = dh + spin * z[:, 4] * cfg.spin_sigma_rad
+        dh += spin * z[:, 4] * cfg.spin_sigma_rad
     h0 = states[:, 2]
-    hm = h0 + 0.5 * dh
+    hm = 0.5 * dh
+    hm += h0
     ch, sh = np.cos(hm), np.sin(hm)
-    fwd = 0.5 * (states[:, 3] + v) * c
+    fwd = states[:, 3] + v
+    fwd *= 0.5
+    fwd *= c
     lat = z[:, 2] * (cfg.lateral_sigma_mps * c)
     iso = math.hypot(cfg.jitter_sigma_m, cfg.gap_sigma_mps * g)
-    states[:, 0] += fwd * ch - lat * sh + iso * z[:, 3]
     zz = rng.standard_normal(p)
-    states[:, 1] += fwd * sh + lat * ch + iso * zz
+    dx = fwd * ch
+    dx -= lat * sh
+    dx += iso * z[:, 3]
+    dy = fwd * sh
+    dy += lat * ch
+    dy += iso * zz
+    states[:, 0] += dx
+    states[:, 1] += dy
     states[:, 2] = wrap_rad(h0 + dh)
     states[:, 3] = v
 

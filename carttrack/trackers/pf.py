@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.monte_carlo import systematic_resample
 
-from ..angles import wrap_rad
+from ..angles import circular_mean_rad, wrap_rad
 from ..config import PFConfig, config_hash
 from ..measurement import Measurements, Trajectory
-from .common import frame_dt, measurement_bounds, numpy_global_seed, weighted_pose_stats
+from .common import frame_dt, measurement_bounds, numpy_global_seed
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
 from .motion import pf_predict
@@ -44,6 +44,46 @@ class PFResult:
     ess: np.ndarray         # (N,) effective sample size after the update
     log_ratio: np.ndarray   # (N,) log p(z | particles) - max_k log p(z | c_k)
     reseeded: np.ndarray    # (N,) bool
+
+
+class _PoseStats:
+    """The filter's per-frame output (weighted mean, circular mean heading, covariance,
+    mean speed) computed for blocks of frames at once: the particles and weights of up
+    to ``block`` frames are kept, then reduced together (vectorised over frames)."""
+
+    def __init__(self, pos, head, cov, speed, particles: int, block: int = 128):
+        self.out = (pos, head, cov, speed)
+        self.x = np.empty((block, particles, 4))
+        self.w = np.empty((block, particles))
+        self.first = 0
+        self.used = 0
+
+    def add(self, i: int, X: np.ndarray, w: np.ndarray) -> None:
+        if self.used == len(self.x):
+            self.flush()
+        if self.used == 0:
+            self.first = i
+        self.x[self.used] = X
+        self.w[self.used] = w
+        self.used += 1
+
+    def flush(self) -> None:
+        b = self.used
+        if b == 0:
+            return
+        pos, head, cov, speed = self.out
+        x, w = self.x[:b], self.w[:b] / self.w[:b].sum(axis=1, keepdims=True)
+        sl = slice(self.first, self.first + b)
+        wr = w[:, None, :]                                   # (b, 1, P)
+        mu = (wr @ x[..., :2])[:, 0]
+        h = circular_mean_rad(x[..., 2], w, axis=1)
+        r = np.empty((b, x.shape[1], 3))
+        np.subtract(x[..., :2], mu[:, None, :], out=r[..., :2])
+        r[..., 2] = wrap_rad(x[..., 2] - h[:, None])
+        pos[sl], head[sl] = mu, h
+        cov[sl] = (r * w[..., None]).transpose(0, 2, 1) @ r
+        speed[sl] = (wr @ x[..., 3:4])[:, 0, 0]
+        self.used = 0
 
 
 def _resample(w: np.ndarray) -> np.ndarray:
@@ -80,7 +120,7 @@ class ParticleFilter:
         pc = self.cfg.pf
         n = pc.particles
         n_map = int(round(pc.init_map_frac * n))
-        x = self._from_candidates(terms, 0, n - n_map, rng, pc.init_sigma_m, math.radians(pc.reseed_sigma_heading_deg))
+        x = self._from_candidates(terms, 0, n - n_map, rng, pc.init_sigma_m, math.radians(pc.init_sigma_heading_deg))
         if n_map:
             mp = self.map if not self.map.is_flat else MapPrior.flat(measurement_bounds(meas))
             m = np.empty((n_map, 4))
@@ -93,8 +133,21 @@ class ParticleFilter:
     def _log_weight(self, terms: FrameTerms, i: int, xy: np.ndarray, h: np.ndarray) -> np.ndarray:
         ll = terms.loglik(i, xy, h)
         if not self.map.is_flat:
-            ll = ll + self.map.log_prob(xy)
+            ll += self.map.log_prob(xy)
         return ll
+
+    def _best_candidate_loglik(self, terms: FrameTerms) -> np.ndarray:
+        """max_k log p(z_i | c_ik) (with the map prior) over each frame's valid candidates
+        (N,): the best a frame could give, for the lost test; vectorised over frames."""
+        n, kk = terms.valid.shape
+        out = np.full(n, -np.inf)
+        for k in range(kk):
+            xy, h = terms.pos_m[:, k], terms.heading_rad[:, k]
+            ll = terms.path_loglik(xy, h)
+            if not self.map.is_flat:
+                ll = ll + self.map.log_prob(xy)
+            out = np.where(terms.valid[:, k], np.maximum(out, ll), out)
+        return out
 
     # --- the filter ---------------------------------------------------------------------------
     def run(self, meas: Measurements, terms: FrameTerms | None = None) -> PFResult:
@@ -118,60 +171,73 @@ class ParticleFilter:
         lost_s = 0.0
         gap = False
         pin = np.exp(np.logaddexp.reduce(terms.logw, axis=1))  # P(some candidate is right), per frame
+        confident_all = pin >= pc.reseed_min_inlier_prob
+        lbest_all = self._best_candidate_loglik(terms)
+        log_p = -math.log(P)
+        stats = _PoseStats(pos, head, cov, speed, P)
         with numpy_global_seed(int(rng.integers(0, 2 ** 32))):
             X = self._init(terms, rng, meas)
-            logw = np.full(P, -math.log(P))
+            logw = np.full(P, log_p)
             for i in range(n):
                 dt = dts[i]
                 if i > 0:
                     pf_predict(X, dt, mc, rng)
-                v = terms.valid[i]
-                nc = int(v.sum())
-                xy = np.concatenate([X[:, :2], terms.pos_m[i, v]])
-                hh = np.concatenate([X[:, 2], terms.heading_rad[i, v]])
-                ll_all = self._log_weight(terms, i, xy, hh)
-                lw = logw + ll_all[:P]
+                ll = self._log_weight(terms, i, X[:, :2], X[:, 2])
+                lw = logw + ll
                 mx = lw.max()
-                lz = mx + math.log(np.exp(lw - mx).sum())
-                lbest = ll_all[P:P + nc].max()
-                ratio = lz - lbest
+                lw -= mx
+                np.maximum(lw, -700.0, out=lw)  # exp(-700) ~ 1e-304 is nothing next to the max (1): no underflow path
+                w = np.exp(lw)
+                tot = w.sum()
+                lz = mx + math.log(tot)
+                w /= tot
+                ratio = lz - lbest_all[i]
                 ratio_out[i] = ratio
-                w = np.exp(lw - lz)
-                ess = 1.0 / np.sum(w * w)
+                ess = 1.0 / (w @ w)
                 ess_out[i] = ess
                 after_gap = dt > mc.coherence_s
                 if after_gap:
                     gap = True  # stays pending until a confident frame re-seeds or the track explains a frame
-                confident = pin[i] >= pc.reseed_min_inlier_prob
-                if ratio < pc.reseed_log_ratio and confident:
+                confident = confident_all[i]
+                explained = ratio >= pc.reseed_log_ratio
+                if not explained and confident:
                     lost_s += dt
-                elif ratio >= pc.reseed_log_ratio:
+                elif explained:
                     lost_s = 0.0
                     if confident:
                         gap = False
                 # after a gap the cart may be anywhere: take a confident frame's candidates as proposals
-                lost = (after_gap and ratio < pc.reseed_log_ratio) or (
-                    confident and (gap or (ratio < pc.reseed_log_ratio and lost_s >= pc.reseed_patience_s)))
+                lost = (after_gap and not explained) or (
+                    confident and (gap or (not explained and lost_s >= pc.reseed_patience_s)))
                 if lost and n_reseed > 0:
-                    X = X[_resample(w)]
-                    repl = rng.choice(P, n_reseed, replace=False)
-                    X[repl] = self._from_candidates(terms, i, n_reseed, rng, pc.reseed_sigma_m, sig_h)
-                    # weight the new set by this frame's likelihood so the estimate uses it
-                    lw = self._log_weight(terms, i, X[:, :2], X[:, 2])
-                    w = np.exp(lw - lw.max())
-                    w /= w.sum()
+                    X, w = self._reseed(terms, i, X, logw, ll, n_reseed, rng, sig_h)
                     reseeded[i] = True
                     lost_s = 0.0
                     gap = False
-                mu, h, c = weighted_pose_stats(X[:, :2], X[:, 2], w)
-                pos[i], head[i], cov[i] = mu, h, c
-                speed[i] = w @ X[:, 3]
+                stats.add(i, X, w)
                 if reseeded[i] or ess < pc.resample_ess_frac * P:
                     X = X[_resample(w)]
-                    logw = np.full(P, -math.log(P))
+                    logw = np.full(P, log_p)
                 else:
                     logw = np.log(np.maximum(w, 1e-300))
+        stats.flush()
         return PFResult(pos, head, cov, speed, ess_out, ratio_out, reseeded)
+
+    def _reseed(self, terms: FrameTerms, i: int, X: np.ndarray, logw: np.ndarray, ll: np.ndarray, n_new: int,
+                rng, sig_h: float) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor resetting on frame i: resample the predicted set by its weights before
+        this frame (``logw``), re-draw ``n_new`` particles from the frame's candidates,
+        and weight every particle once by this frame's likelihood (``ll``: the
+        survivors' is already known). Returns the particles and their normalised weights."""
+        P = len(X)
+        idx = _resample(np.exp(logw - logw.max()))
+        X = X[idx]
+        ll = ll[idx]
+        repl = rng.choice(P, n_new, replace=False)
+        X[repl] = self._from_candidates(terms, i, n_new, rng, self.cfg.pf.reseed_sigma_m, sig_h)
+        ll[repl] = self._log_weight(terms, i, X[repl, :2], X[repl, 2])
+        w = np.exp(ll - ll.max())
+        return X, w / w.sum()
 
     def track(self, measurements: Measurements) -> Trajectory:
         r = self.run(measurements)
