@@ -111,20 +111,9 @@ def targets(ev, ds, cache, k: int, seed: int, trackers) -> str:
                        f"{s['pe_max']:.2f} {'ok' if s['pe_max'] <= 3 else 'MISSED'} | "
                        f"{s['oe_mean']:.2f} {'ok' if s['oe_mean'] < 4 else 'MISSED'} |")
     # speed on one ~5,000-frame sequence: videos 4 and 0, each localized against its own references
-    from carttrack.measurement import Measurements
-    parts, refs_all = [], [ds.video(v) for v in ds.labelled_ids]
-    t_off = 0.0
-    for vid in [v for v in (4, 0) if v in ds.videos][:2]:
-        loc = make_localizer("cnn", cache, k=k).fit(reference_for(ds, vid))
-        m = loc.localize(ds.video(vid))
-        parts.append((m, t_off))
-        t_off += m.t_s[-1] + 60.0
-    if parts:
-        cat = Measurements(tuple(n for m, _ in parts for n in m.names), np.concatenate([m.t_s + o for m, o in parts]),
-                           np.concatenate([m.pos_m for m, _ in parts]), np.concatenate([m.heading_rad for m, _ in parts]),
-                           np.concatenate([m.score for m, _ in parts]), np.concatenate([m.valid for m, _ in parts]),
-                           source=parts[0][0].source)
-        ctx = store_context("cnn", refs_all, cache, k, seed)
+    cat = speed_sequence(ds, cache, k)
+    if cat is not None:
+        ctx = store_context("cnn", [ds.video(v) for v in ds.labelled_ids], cache, k, seed)
         out.append(f"\nSpeed on one {len(cat)}-frame sequence (videos 4 then 0, 60 s apart), measurements precomputed:\n")
         out.append("| tracker | seconds | frames/s | target |\n|---|---|---|---|")
         for t in probs:
@@ -136,6 +125,25 @@ def targets(ev, ds, cache, k: int, seed: int, trackers) -> str:
             out.append(f"| {t} | {secs:.2f} | {len(cat) / secs:.0f} | "
                        f"{'-' if goal is None else goal[0] + (' ok' if goal[1] else ' MISSED')} |")
     return "\n".join(out) + "\n"
+
+
+def speed_sequence(ds, cache, k: int):
+    """The ~5,000-frame speed sequence: videos 4 then 0 (60 s apart), each localized
+    against its own references (leave-one-video-out); None without those videos."""
+    from carttrack.measurement import Measurements
+    parts = []
+    t_off = 0.0
+    for vid in [v for v in (4, 0) if v in ds.videos][:2]:
+        loc = make_localizer("cnn", cache, k=k).fit(reference_for(ds, vid))
+        m = loc.localize(ds.video(vid))
+        parts.append((m, t_off))
+        t_off += m.t_s[-1] + 60.0
+    if not parts:
+        return None
+    return Measurements(tuple(n for m, _ in parts for n in m.names), np.concatenate([m.t_s + o for m, o in parts]),
+                        np.concatenate([m.pos_m for m, _ in parts]), np.concatenate([m.heading_rad for m, _ in parts]),
+                        np.concatenate([m.score for m, _ in parts]), np.concatenate([m.valid for m, _ in parts]),
+                        source=parts[0][0].source)
 
 
 def versus_top1(ev, trackers) -> str:

@@ -154,7 +154,8 @@ def test_smoother_marginals_shrink_with_measurements(store, ctx, noisy):
     # dropping the measurements of a stretch leaves the chain there less certain
     v = meas.valid.copy()
     pos = meas.pos_m.copy()
-    pos[100:130] = pos[100:130] + 40.0  # far off the map: pure outliers
+    # far off the map and scattered (consistently shifted candidates would be a kidnap, and followed)
+    pos[100:130] = np.random.default_rng(0).uniform(40.0, 80.0, pos[100:130].shape)
     m2 = Measurements(meas.names, meas.t_s, pos, meas.heading_rad, meas.score, v, None, None, meas.source)
     t2 = make_tracker("smoother", ctx).track(m2)
     assert np.trace(t2.cov[115, :2, :2]) > 2 * np.trace(traj.cov[115, :2, :2])

@@ -44,6 +44,7 @@ look-ahead (output delay ``lag_s``); its covariance is the smoother's marginal t
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -61,6 +62,29 @@ from .pf import ParticleFilter
 from .sequence import candidate_sequence, sequence_poses
 
 WEAK_PRIOR_SIGMA = np.array([30.0, 30.0, math.pi])  # keeps frames without any unary factor well-posed
+# Longest chain eliminated in frame order. gtsam's elimination tree, Bayes tree and their
+# destructors recurse once per tree level: frame order makes a chain of N frames N levels
+# deep, and ~90,000 frames overflow an 8 MB stack (a segfault). Longer sequences use the
+# nested-dissection order of :func:`elimination_ordering` (log2 N levels, same solution).
+CHAIN_ORDER_MAX_FRAMES = 10_000
+
+
+def elimination_ordering(n: int, chain_max: int | None = None) -> gtsam.Ordering:
+    """Elimination order of a chain of ``n`` poses: frame order up to ``chain_max``
+    (default :data:`CHAIN_ORDER_MAX_FRAMES`; no fill-in, the fastest), else nested
+    dissection: frames sorted by the number of trailing zero bits of ``i + 1`` (every
+    other frame first, then every fourth, ...), an elimination tree ``log2(n)`` deep:
+    bounded stack on any length, at about 1.5 times the solve time of frame order."""
+    return _ordering(int(n), n <= (CHAIN_ORDER_MAX_FRAMES if chain_max is None else chain_max))
+
+
+@functools.lru_cache(maxsize=4)
+def _ordering(n: int, frame_order: bool) -> gtsam.Ordering:
+    if frame_order:
+        return gtsam.Ordering(list(range(n)))
+    x = np.arange(1, n + 1)
+    level = np.log2(x & -x).astype(int)  # trailing zero bits of i + 1
+    return gtsam.Ordering([int(i) for i in np.argsort(level, kind="stable")])
 
 
 def _rot3(theta: float) -> np.ndarray:
@@ -68,20 +92,27 @@ def _rot3(theta: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def local_to_global_cov(cov_local: np.ndarray, theta: float) -> np.ndarray:
+def local_to_global_cov(cov_local: np.ndarray, theta) -> np.ndarray:
     """gtsam's Pose2 covariance (tangent space at the pose: x, y in the pose's frame)
-    to (x, y, heading) in the world frame."""
-    r = _rot3(theta)
-    return r @ cov_local @ r.T
+    to (x, y, heading) in the world frame; (3, 3) and a float, or (N, 3, 3) and (N,)."""
+    th = np.asarray(theta, float)
+    c, s = np.cos(th), np.sin(th)
+    r = np.zeros(th.shape + (3, 3))
+    r[..., 0, 0], r[..., 0, 1], r[..., 1, 0], r[..., 1, 1], r[..., 2, 2] = c, -s, s, c, 1.0
+    return r @ cov_local @ np.swapaxes(r, -1, -2)
+
+
+@functools.lru_cache(maxsize=16)
+def _m_estimator(kind: str, k: float):
+    return {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.noiseModel.mEstimator.Huber,
+            "tukey": gtsam.noiseModel.mEstimator.Tukey}[kind].Create(k)
 
 
 def _robust(cfg, base):
     kind, k = cfg.smoother.robust, cfg.smoother.robust_k
     if kind == "none":
         return base
-    est = {"cauchy": gtsam.noiseModel.mEstimator.Cauchy, "huber": gtsam.noiseModel.mEstimator.Huber,
-           "tukey": gtsam.noiseModel.mEstimator.Tukey}[kind].Create(k)
-    return gtsam.noiseModel.Robust.Create(est, base)
+    return gtsam.noiseModel.Robust.Create(_m_estimator(kind, float(k)), base)
 
 
 class _Factors:
@@ -157,6 +188,16 @@ class _Factors:
                                                                      float(wrap_rad(mean[2]))), nm)
         return out
 
+    def motion_graph(self) -> gtsam.NonlinearFactorGraph:
+        """The between factors of the whole sequence (built once)."""
+        g = getattr(self, "_motion", None)
+        if g is None:
+            g = gtsam.NonlinearFactorGraph()
+            for i in range(1, len(self.dts)):
+                g.add(self.between(i))
+            self._motion = g
+        return g
+
     def weak(self, i: int, pose: np.ndarray):
         return gtsam.PriorFactorPose2(i, gtsam.Pose2(float(pose[0]), float(pose[1]), float(pose[2])), self._weak)
 
@@ -169,10 +210,9 @@ def _values(poses: np.ndarray) -> gtsam.Values:
 
 
 def _poses(values: gtsam.Values, n: int) -> np.ndarray:
-    out = np.empty((n, 3))
-    for i in range(n):
-        p = values.atPose2(i)
-        out[i] = (p.x(), p.y(), p.theta())
+    out = np.asarray(gtsam.utilities.extractPose2(values), float)  # (n, 3), in key order 0..n-1
+    if out.shape != (n, 3):
+        raise RuntimeError(f"expected {n} Pose2 values, got {out.shape}")
     return out
 
 
@@ -203,29 +243,26 @@ class SmootherTracker:
                 "measurement_model": self.model.params(), "calibration": self.model.info, **kw}
 
     def smooth(self, meas: Measurements, terms: FrameTerms, init: np.ndarray,
-               max_rounds: int | None = None) -> "SmoothResult":
+               max_rounds: int | None = None, factors: "_Factors | None" = None) -> "SmoothResult":
         """EM / max-mixture smoothing from ``init`` (N, 3), at most ``max_rounds``
         association rounds (default ``smoother.iterations``): the poses, the final graph
         and values, the chosen candidate per frame (-1: outlier), the rounds run, whether
         it converged, and the final objective (:meth:`objective`). Calling it again from
-        a result's poses continues the same iteration."""
+        a result's poses continues the same iteration. ``factors`` (of this sequence)
+        may be passed to reuse its between factors."""
         n = len(meas)
         sc = self.cfg.smoother
-        fac = _Factors(self.cfg, terms, meas.t_s)
-        base = gtsam.NonlinearFactorGraph()
-        for i in range(1, n):
-            base.add(fac.between(i))
-        base.add(fac.weak(0, init[0]))
+        fac = factors if factors is not None else _Factors(self.cfg, terms, meas.t_s)
+        motion = fac.motion_graph()
+        base = gtsam.NonlinearFactorGraph(motion)
+        base.add(fac.weak(0, init[0]))  # numerical anchor only: not part of the objective
         est = init.copy()
         chosen = None
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(sc.max_lm_iterations)
         params.setRelativeErrorTol(1e-4)
         params.setAbsoluteErrorTol(1e-4)
-        order = gtsam.Ordering()
-        for i in range(n):
-            order.push_back(i)
-        params.setOrdering(order)  # a chain in frame order: no fill-in, no COLAMD per solve
+        params.setOrdering(elimination_ordering(n))  # a chain: no fill-in, no COLAMD per solve
         rounds = 0
         converged = False
         values = _values(est)
@@ -254,29 +291,39 @@ class SmootherTracker:
         if chosen is None:
             k, inlier = terms.best_component(est[:, :2], est[:, 2])
             chosen = np.where(inlier, k, -1)
-        objective = self.objective(base, terms, est, values, meas.t_s)
+        objective = self.objective(terms, est, meas.t_s, values, motion)
         return SmoothResult(est, graph, values, chosen, rounds, converged, objective)
 
     def covariances(self, r: "SmoothResult") -> np.ndarray | None:
-        """Per-frame (x, y, heading) covariances from gtsam.Marginals (``smoother.marginals``)."""
+        """Per-frame (x, y, heading) covariances (``smoother.marginals``): the marginals
+        of the final graph linearised at the estimate, from gtsam's Bayes tree eliminated
+        in :func:`elimination_ordering` (what ``gtsam.Marginals`` computes, without its
+        COLAMD order, whose tree is as deep as a long chain)."""
         if not self.cfg.smoother.marginals:
             return None
         n = len(r.est)
+        tree = r.graph.linearize(r.values).eliminateMultifrontal(elimination_ordering(n))
         cov = np.empty((n, 3, 3))
-        marg = gtsam.Marginals(r.graph, r.values)
         for i in range(n):
-            cov[i] = local_to_global_cov(marg.marginalCovariance(i), r.est[i, 2])
-        return ensure_psd(cov)
+            cov[i] = tree.marginalCovariance(i)
+        return ensure_psd(local_to_global_cov(cov, r.est[:, 2]))
 
-    def objective(self, base: gtsam.NonlinearFactorGraph, terms: FrameTerms, est: np.ndarray, values,
-                  t_s: np.ndarray) -> float:
-        """Negative log posterior of a trajectory, up to a constant, under the exact
-        models rather than the approximations optimised by gtsam: the motion factors'
-        error plus the backward-motion penalty (:func:`carttrack.trackers.motion.reverse_penalty`:
-        the cart's forward step is a split normal, the between factor its symmetric
-        approximation), minus the tempered mixture log-likelihood of every frame (not
-        its robust Gaussian approximation)."""
-        return (float(base.error(values)) + reverse_penalty(est, t_s, self.cfg.motion)
+    def objective(self, terms: FrameTerms, est: np.ndarray, t_s: np.ndarray, values: gtsam.Values | None = None,
+                  motion: gtsam.NonlinearFactorGraph | None = None) -> float:
+        """Negative log posterior of a trajectory ``est`` (N, 3), up to a constant, under
+        the exact models rather than the approximations optimised by gtsam: the motion
+        (between) factors' error plus the backward-motion penalty
+        (:func:`carttrack.trackers.motion.reverse_penalty`: the cart's forward step is a
+        split normal, the between factor its symmetric approximation), minus the tempered
+        mixture log-likelihood of every frame (not its robust Gaussian approximation).
+        A function of the trajectory alone: the same for every start (the weak prior
+        that anchors each start's graph is not part of it). ``values`` (``est`` as gtsam
+        Values) and ``motion`` (the between factors) may be passed to save building them."""
+        if motion is None:
+            motion = _Factors(self.cfg, terms, t_s).motion_graph()
+        if values is None:
+            values = _values(est)
+        return (float(motion.error(values)) + reverse_penalty(est, t_s, self.cfg.motion)
                 - float(np.sum(terms.path_loglik(est[:, :2], est[:, 2]))))
 
     def starts(self, measurements: Measurements, terms: FrameTerms, pf) -> dict[str, np.ndarray]:
@@ -301,11 +348,12 @@ class SmootherTracker:
         starts = self.starts(measurements, terms, pf)
         # several starts: a few rounds each, then the one with the lowest negative log posterior goes on
         first = sc.sequence_select_rounds if len(starts) > 1 else sc.iterations
-        results = {name: self.smooth(measurements, terms, init, first) for name, init in starts.items()}
+        fac = _Factors(self.cfg, terms, measurements.t_s)
+        results = {name: self.smooth(measurements, terms, init, first, fac) for name, init in starts.items()}
         start = min(results, key=lambda name: results[name].objective)
         r = results[start]
         if not r.converged and r.rounds < sc.iterations:
-            more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds)
+            more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds, fac)
             r = replace(more, rounds=r.rounds + more.rounds)
         cov = self.covariances(r)
         if cov is None:
