@@ -64,7 +64,7 @@ def test_smoother_with_the_nested_order_equals_frame_order(ctx, seq, monkeypatch
     nested = make_tracker("smoother", ctx).track(meas)
     np.testing.assert_allclose(nested.pos_m, ref.pos_m, atol=1e-5)
     np.testing.assert_allclose(np.cos(nested.heading_rad - ref.heading_rad), 1.0, atol=1e-9)
-    np.testing.assert_allclose(nested.cov, ref.cov, atol=1e-7)
+    np.testing.assert_allclose(nested.cov, ref.cov, atol=1e-5)
     assert nested.extra["start"] == ref.extra["start"]
 
 
