@@ -1,0 +1,221 @@
+#!/usr/bin/env python3
+"""Tracker speed, long sequences and accuracy before / after a change.
+
+1. Frames per second of every tracker on the benchmark's ~5,000-frame speed sequence
+   (real videos 4 then 0, each localized against its own references; see
+   ``benchmark.speed_sequence``), for this checkout and, with ``--baseline DIR``, for
+   another checkout of carttrack (e.g. ``git worktree add /tmp/base 4c90640``), run in
+   alternating subprocesses on the same measurements, ``--repeats`` times; medians.
+2. Long sequences: ``carttrack smooth`` on the straight-line sequence of issue 12
+   (one candidate per frame, 3 fps) of each length in ``--lengths``, per tracker, each
+   in its own process: wall time and peak memory (``/usr/bin/time``), exit status.
+3. Accuracy: the error tables of two ``benchmark.py`` results files (``--accuracy
+   BEFORE AFTER``, and ``--synthetic-accuracy BEFORE AFTER``) side by side.
+
+usage: python evaluation/tracker_speed.py [--data ../shared/egocart] [--baseline DIR]
+       [--repeats 3] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
+       [--accuracy BEFORE.md AFTER.md] [--synthetic-accuracy BEFORE.md AFTER.md]
+       [--out evaluation/results_tracker_speed.md]
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import pickle
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+
+from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
+
+TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
+
+# run in a subprocess whose sys.path starts at the checkout under test
+SPEED_CHILD = r"""
+import pickle, sys, time
+sys.path.insert(0, sys.argv[1])
+from carttrack.trackers import make_tracker
+meas, ctx = pickle.load(open(sys.argv[2], "rb"))
+for name in sys.argv[3].split(","):
+    tr = make_tracker(name, ctx)
+    c0, w0 = time.process_time(), time.perf_counter()
+    tr.track(meas)
+    print(name, time.perf_counter() - w0, time.process_time() - c0, flush=True)
+"""
+
+
+def speed_rows(roots: dict[str, Path], seq_file: Path, n: int, trackers, repeats: int) -> str:
+    wall: dict = {}
+    cpu: dict = {}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
+    for _ in range(repeats):
+        for tag, root in roots.items():  # alternate the checkouts: both see the same machine load
+            out = subprocess.run([sys.executable, "-c", SPEED_CHILD, str(root), str(seq_file), ",".join(trackers)],
+                                 capture_output=True, text=True, env=env, cwd=str(root))
+            if out.returncode != 0:
+                raise RuntimeError(f"{tag} speed run failed: {out.stderr[-2000:]}")
+            for line in out.stdout.splitlines():
+                name, w, c = line.split()
+                wall.setdefault((tag, name), []).append(float(w))
+                cpu.setdefault((tag, name), []).append(float(c))
+    tags = list(roots)
+    head = "| tracker | " + " | ".join(f"{t}: frames/s (wall) | {t}: frames/s (CPU)" for t in tags)
+    if len(tags) == 2:
+        head += f" | speed-up ({tags[1]} / {tags[0]}, wall)"
+    rows = [head + " |", "|" + "---|" * (1 + 2 * len(tags) + (len(tags) == 2))]
+    for name in trackers:
+        cells = []
+        for t in tags:
+            cells += [f"{n / statistics.median(wall[t, name]):.0f}", f"{n / statistics.median(cpu[t, name]):.0f}"]
+        if len(tags) == 2:
+            cells.append(f"{statistics.median(wall[tags[0], name]) / statistics.median(wall[tags[1], name]):.2f}x")
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def line_csv(path: Path, n: int) -> None:
+    """Issue 12's repro: a cart at 0.9 m/s along x, one candidate per frame, 3 fps."""
+    with open(path, "w") as f:
+        f.write("t,x,y,theta\n")
+        f.writelines(f"{i / 3:.4f},{0.3 * i:.3f},0,0\n" for i in range(n))
+
+
+def long_rows(root: Path, lengths, trackers, timeout_s: float) -> str:
+    rows = ["| frames | tracker | exit | wall s | frames/s | peak memory MiB |", "|---|---|---|---|---|---|"]
+    exe = Path(sys.executable).parent / "carttrack"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in lengths:
+            src = Path(tmp) / f"line_{n}.csv"
+            line_csv(src, n)
+            for name in trackers:
+                out_csv = Path(tmp) / f"out_{name}_{n}.csv"
+                cmd = ["/usr/bin/time", "-f", "TIME %e %M", str(exe), "smooth", str(src), "--tracker", name,
+                       "--out", str(out_csv), "--no-progress"]
+                try:
+                    r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(root), timeout=timeout_s)
+                    stats = [ln for ln in r.stderr.splitlines() if ln.startswith("TIME ")]
+                    rc = r.returncode
+                    wall, rss = (float(stats[-1].split()[1]), int(stats[-1].split()[2]) / 1024) if stats else (None, None)
+                    ok = rc == 0 and out_csv.is_file() and sum(1 for _ in open(out_csv)) == n + 1
+                except subprocess.TimeoutExpired:
+                    rc, wall, rss, ok = "timeout", timeout_s, None, False
+                status = f"{rc}" + ("" if ok else " (no complete output)")
+                rows.append(f"| {n:,} | {name} | {status} | {'-' if wall is None else f'{wall:.1f}'} | "
+                            f"{'-' if not wall else f'{n / wall:.0f}'} | {'-' if rss is None else f'{rss:.0f}'} |")
+                print(rows[-1], flush=True)
+                out_csv.unlink(missing_ok=True)
+            src.unlink()
+    return "\n".join(rows) + "\n"
+
+
+def error_table(md: str) -> dict:
+    """(video, method) -> the row's cells, from a benchmark results file's error table."""
+    out = {}
+    lines = md.split("## Errors per video")[1].splitlines()
+    header = None
+    for ln in lines:
+        if ln.startswith("| video |"):
+            header = [c.strip() for c in ln.strip("|").split("|")]
+        elif header and ln.startswith("|") and not ln.startswith("|---"):
+            cells = [c.strip() for c in ln.strip("|").split("|")]
+            out[cells[0], cells[1]] = dict(zip(header, cells))
+        elif header and not ln.startswith("|"):
+            break
+    return out
+
+
+def accuracy_rows(before: Path, after: Path) -> str:
+    a, b = error_table(before.read_text()), error_table(after.read_text())
+    keys = ("mean pos (m)", "median pos (m)", "p95 pos (m)", "max pos (m)", "mean ori (deg)", "median ori (deg)")
+    rows = ["| video | method | " + " | ".join(f"{k} before / after" for k in keys) + " | same |",
+            "|---|---|" + "---|" * (len(keys) + 1)]
+    for key in a:
+        if key not in b:
+            continue
+        same = all(a[key][k] == b[key][k] for k in keys)
+        rows.append(f"| {key[0]} | {key[1]} | " + " | ".join(f"{a[key][k]} / {b[key][k]}" for k in keys)
+                    + f" | {'yes' if same else 'NO'} |")
+    return "\n".join(rows) + "\n"
+
+
+def _commit(root: Path) -> str:
+    try:
+        out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "egocart")
+    ap.add_argument("--baseline", type=Path, default=None, help="another carttrack checkout to compare with")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--lengths", default="10000,100000,250000")
+    ap.add_argument("--trackers", default=",".join(TRACKERS))
+    ap.add_argument("--long-timeout", type=float, default=1800.0)
+    ap.add_argument("--accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
+    ap.add_argument("--synthetic-accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
+    ap.add_argument("--skip", default="", help="comma list of sections to skip: speed,long")
+    ap.add_argument("--out", type=Path, default=HERE / "results_tracker_speed.md")
+    args = ap.parse_args(argv)
+    trackers = [t for t in args.trackers.split(",") if t]
+    skip = set(args.skip.split(","))
+    from benchmark import machine, speed_sequence
+    started = datetime.datetime.now(datetime.timezone.utc)
+    load0 = os.getloadavg()
+    md = (f"# Tracker speed, long sequences and accuracy\n\n"
+          f"- command: `python evaluation/tracker_speed.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+          f"- machine: {machine()}; **shared with other jobs** (load average at the start "
+          f"{load0[0]:.1f} / {load0[1]:.1f} / {load0[2]:.1f} on {os.cpu_count()} CPUs): compare numbers within a table, "
+          f"not with other files\n- date: {started.isoformat(timespec='seconds')}\n- code: {_commit(ROOT)}\n"
+          f"- trackers single-threaded (OMP_NUM_THREADS=1), each run in its own process\n\n")
+    if "speed" not in skip:
+        from carttrack.data import load_dataset
+        from carttrack.pipeline import store_context
+        ds = load_dataset(args.data)
+        cache = default_cache_dir()
+        meas = speed_sequence(ds, cache, 10)
+        ctx = store_context("cnn", [ds.video(v) for v in ds.labelled_ids], cache, 10, 0)
+        with tempfile.TemporaryDirectory() as tmp:
+            seq_file = Path(tmp) / "seq.pkl"
+            seq_file.write_bytes(pickle.dumps((meas, ctx)))
+            roots = {"before": args.baseline.resolve(), "after": ROOT} if args.baseline else {"this": ROOT}
+            t0 = time.perf_counter()
+            table = speed_rows(roots, seq_file, len(meas), trackers, args.repeats)
+        md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0), measurements precomputed\n\n"
+               + (f"before: `{args.baseline}`; after: this checkout. " if args.baseline else "")
+               + f"Median of {args.repeats} runs per checkout, the checkouts alternating "
+               f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n")
+        print(table, flush=True)
+    if "long" not in skip:
+        lengths = [int(x) for x in args.lengths.split(",") if x]
+        md += ("## Long sequences: `carttrack smooth` on issue 12's straight-line input (one candidate per frame, "
+               "3 fps), per tracker\n\nwall time and peak resident memory of the whole command (reading, "
+               "tracking, writing) from `/usr/bin/time`; exit 0 with every row written is success.\n\n"
+               + long_rows(ROOT, lengths, trackers, args.long_timeout) + "\n")
+    if args.accuracy:
+        md += (f"## Accuracy on the real videos, leave-one-video-out, cnn localizer: before (`{args.accuracy[0]}`) "
+               f"/ after (`{args.accuracy[1]}`)\n\n" + accuracy_rows(*args.accuracy) + "\n")
+    if args.synthetic_accuracy:
+        md += (f"## Accuracy on the synthetic store: before (`{args.synthetic_accuracy[0]}`) / after "
+               f"(`{args.synthetic_accuracy[1]}`)\n\n" + accuracy_rows(*args.synthetic_accuracy) + "\n")
+    load1 = os.getloadavg()
+    md += f"Load average at the end: {load1[0]:.1f} / {load1[1]:.1f} / {load1[2]:.1f}.\n"
+    atomic_write_text(args.out, md)
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
