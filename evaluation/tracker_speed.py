@@ -91,15 +91,16 @@ def line_csv(path: Path, n: int) -> None:
 
 def long_rows(root: Path, lengths, trackers, timeout_s: float) -> str:
     rows = ["| frames | tracker | exit | wall s | frames/s | peak memory MiB |", "|---|---|---|---|---|---|"]
-    exe = Path(sys.executable).parent / "carttrack"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # the CLI of the checkout at ``root`` (not whatever carttrack is installed)
+    cli = f"import sys; sys.path.insert(0, {str(root)!r}); from carttrack.cli import main; sys.exit(main(sys.argv[1:]))"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
     with tempfile.TemporaryDirectory() as tmp:
         for n in lengths:
             src = Path(tmp) / f"line_{n}.csv"
             line_csv(src, n)
             for name in trackers:
                 out_csv = Path(tmp) / f"out_{name}_{n}.csv"
-                cmd = ["/usr/bin/time", "-f", "TIME %e %M", str(exe), "smooth", str(src), "--tracker", name,
+                cmd = ["/usr/bin/time", "-f", "TIME %e %M", sys.executable, "-c", cli, "smooth", str(src), "--tracker", name,
                        "--out", str(out_csv), "--no-progress"]
                 try:
                     r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=str(root), timeout=timeout_s)
@@ -167,6 +168,7 @@ def main(argv=None) -> int:
     ap.add_argument("--accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
     ap.add_argument("--synthetic-accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
     ap.add_argument("--skip", default="", help="comma list of sections to skip: speed,long")
+    ap.add_argument("--code", type=Path, default=ROOT, help="the checkout whose trackers the long-sequence runs use")
     ap.add_argument("--out", type=Path, default=HERE / "results_tracker_speed.md")
     args = ap.parse_args(argv)
     trackers = [t for t in args.trackers.split(",") if t]
@@ -203,7 +205,8 @@ def main(argv=None) -> int:
         md += ("## Long sequences: `carttrack smooth` on issue 12's straight-line input (one candidate per frame, "
                "3 fps), per tracker\n\nwall time and peak resident memory of the whole command (reading, "
                "tracking, writing) from `/usr/bin/time`; exit 0 with every row written is success.\n\n"
-               + long_rows(ROOT, lengths, trackers, args.long_timeout) + "\n")
+               + f"code: `{args.code}` ({_commit(args.code) if (args.code / '.git').exists() else 'a snapshot'})\n\n"
+               + long_rows(args.code.resolve(), lengths, trackers, args.long_timeout) + "\n")
     if args.accuracy:
         md += (f"## Accuracy on the real videos, leave-one-video-out, cnn localizer: before (`{args.accuracy[0]}`) "
                f"/ after (`{args.accuracy[1]}`)\n\n" + accuracy_rows(*args.accuracy) + "\n")
