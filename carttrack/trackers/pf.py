@@ -14,9 +14,14 @@ of frames whose inlier probability is at least ``reseed_min_inlier_prob`` (confi
 matches only: a stretch of low-similarity frames, e.g. while the cart turns in front
 of a blank wall, is coasted through), or right after a time gap (longer than
 ``motion.coherence_s``: the cart may be anywhere) on the first frame, or the first
-confident frame, that the particles do not explain, it is lost: it resamples and re-draws ``reseed_fraction`` of the particles from the
-frame's candidates (sensor resetting). A single confident wrong match is not enough
-to trigger it; a kidnapped cart is.
+confident frame, that the particles do not explain, it is lost: it resamples the
+predicted particles (by their weights before the frame), re-draws ``reseed_fraction``
+of them from the frame's candidates (sensor resetting) and weights the new set once by
+the frame's likelihood. A single confident wrong match is not enough to trigger it; a
+kidnapped cart is.
+
+The initial particles are drawn around the first frame's candidates with
+``init_sigma_m`` / ``init_sigma_heading_deg`` (and ``init_map_frac`` of them over the map).
 """
 from __future__ import annotations
 

@@ -29,8 +29,14 @@ at the current estimate, optimise with Levenberg-Marquardt):
   component at the current estimate, or none when the outlier floor is more likely;
   stops when the association no longer changes.
 
-Per-frame covariances come from ``gtsam.Marginals``
-(rotated from each pose's local frame into (x, y, heading)).
+Per-frame covariances are the marginals of the final graph (gtsam's Bayes tree,
+rotated from each pose's local frame into (x, y, heading)).
+
+Any length: gtsam eliminates the chain in frame order up to
+:data:`CHAIN_ORDER_MAX_FRAMES` frames and in a nested-dissection order beyond
+(:func:`elimination_ordering`): the same solution, with an elimination tree log2(N)
+levels deep instead of N (gtsam recurses once per level: ~90,000 frames in frame order
+overflow an 8 MB stack). Time and memory grow linearly with the length.
 
 Unary factors are tempered by the per-frame ``likelihood_power`` (information times
 the power), like the particle filter's likelihood.
