@@ -174,12 +174,16 @@ class _Factors:
             mh = wrap_rad(est[:, 2] + np.sum(rf * off, 1) / np.maximum(Rf, 1e-12))
             sp = 1.0 / math.sqrt(t.inv_sp2)
             sh = 1.0 / math.sqrt(t.inv_sh2)
-            for i in np.nonzero(Rp >= min_resp)[0]:
-                sig_h = sh / math.sqrt(p[i] * Rf[i]) if Rf[i] > 1e-4 else 10.0
-                nm = _robust(self.cfg, gtsam.noiseModel.Diagonal.Sigmas(
-                    np.array([sp / math.sqrt(p[i] * Rp[i])] * 2 + [min(sig_h, 10.0)])))
-                out[int(i)] = gtsam.PriorFactorPose2(int(i), gtsam.Pose2(float(mp[i, 0]), float(mp[i, 1]),
-                                                                         float(mh[i])), nm)
+            idx = np.nonzero(Rp >= min_resp)[0]
+            sig = np.empty((len(idx), 3))
+            sig[:, 0] = sp / np.sqrt(p[idx] * Rp[idx])
+            sig[:, 1] = sig[:, 0]
+            with np.errstate(divide="ignore"):
+                sig[:, 2] = np.where(Rf[idx] > 1e-4, np.minimum(sh / np.sqrt(p[idx] * Rf[idx]), 10.0), 10.0)
+            pose = np.column_stack([mp[idx], mh[idx]]).tolist()
+            for j, i in enumerate(idx.tolist()):
+                nm = _robust(self.cfg, gtsam.noiseModel.Diagonal.Sigmas(sig[j]))
+                out[i] = gtsam.PriorFactorPose2(i, gtsam.Pose2(*pose[j]), nm)
             return out
         for i in np.nonzero(rp.sum(1) >= min_resp)[0]:
             ks = np.nonzero(rp[i] > 1e-6)[0]
