@@ -60,8 +60,10 @@ def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig,
     if terms.isotropic:
         with np.errstate(divide="ignore"):
             e_in = terms.logc_pos + math.log(terms.c_vm + terms.c_unif)
-        mvar_pos = np.full(terms.valid.shape, 1.0 / terms.inv_sp2)
-        mvar_h = np.full(terms.valid.shape, 1.0 / terms.inv_sh2)
+        # one measurement variance for every candidate: (N, 1), broadcast (the transition
+        # variances are then per frame pair, not per candidate pair)
+        mvar_pos = np.full((n, 1), 1.0 / terms.inv_sp2)
+        mvar_h = np.full((n, 1), 1.0 / terms.inv_sh2)
     else:
         e_in = terms.logw + terms.log_norm
         cov = np.linalg.inv(terms.inv_cov)
