@@ -1,7 +1,7 @@
 """Long sequences (bounded stack) and the fast paths of the trackers: each fast path
 against its closed form or the straightforward computation it replaces, and the
-tracker fixes of issue 12 item 15 (re-seed weights, start-independent objective,
-initial heading spread)."""
+tracker points of issue 12 item 15 (re-seed weights as documented, start-independent
+objective, initial heading spread)."""
 from __future__ import annotations
 
 import math
@@ -172,23 +172,26 @@ def test_pf_statistics_per_block_equal_the_per_frame_ones(ctx, seq):
 
 # --- issue 12 item 15 ---------------------------------------------------------------------------
 
-def test_reseeded_particles_are_weighted_once(ctx, seq):
-    """Sensor resetting: the survivors are drawn by their weights before the frame
-    (uniform here: each particle once) and every particle's weight is its likelihood
-    under the frame, once (the old code resampled by the likelihood and then weighted
-    by it again)."""
+def test_reseed_weighting_is_the_documented_one(ctx, seq):
+    """Sensor resetting as documented in ParticleFilter._reseed: the survivors are drawn
+    by their posterior weights (a far-off half of the set, which explains the frame
+    more than e^8 times worse, is not drawn), and the new set's weights are the frame's
+    likelihood of each particle (the sharpened update, kept because counting the
+    likelihood once measured worse)."""
     _, meas = seq
     pf = make_tracker("pf", ctx)
     terms = pf.model.prepare(meas)
     rng = np.random.default_rng(2)
     P, i = 200, 30
-    X = np.column_stack([terms.pos_m[i, 0] + rng.normal(size=(P, 2)), rng.uniform(-np.pi, np.pi, P),
+    X = np.column_stack([terms.pos_m[i, 0] + rng.normal(size=(P, 2)) * 0.2, np.full(P, terms.heading_rad[i, 0]),
                          np.full(P, 0.5)])
+    X[P // 2:, :2] += 25.0
     logw = np.full(P, -math.log(P))
     ll = pf._log_weight(terms, i, X[:, :2], X[:, 2])
+    assert ll[P // 2:].max() < ll[:P // 2].min() - 8.0
     X2, w2 = pf._reseed(terms, i, X.copy(), logw, ll.copy(), 40, rng, math.radians(10))
-    kept = np.all(X2 == X, axis=1)
-    assert kept.sum() == P - 40  # uniform prior weights: the systematic resample keeps every particle once
+    from_old = (X2[:, None, :] == X[None]).all(-1)
+    assert from_old.sum() == P - 40 and not from_old[:, P // 2:].any()
     lik = pf._log_weight(terms, i, X2[:, :2], X2[:, 2])
     np.testing.assert_allclose(np.log(w2) - lik, (np.log(w2) - lik)[0], atol=1e-9)
     assert abs(w2.sum() - 1.0) < 1e-12

@@ -14,11 +14,11 @@ of frames whose inlier probability is at least ``reseed_min_inlier_prob`` (confi
 matches only: a stretch of low-similarity frames, e.g. while the cart turns in front
 of a blank wall, is coasted through), or right after a time gap (longer than
 ``motion.coherence_s``: the cart may be anywhere) on the first frame, or the first
-confident frame, that the particles do not explain, it is lost: it resamples the
-predicted particles (by their weights before the frame), re-draws ``reseed_fraction``
-of them from the frame's candidates (sensor resetting) and weights the new set once by
-the frame's likelihood. A single confident wrong match is not enough to trigger it; a
-kidnapped cart is.
+confident frame, that the particles do not explain, it is lost: it resamples, re-draws
+``reseed_fraction`` of the particles from the frame's candidates (sensor resetting) and
+weights the new set by the frame's likelihood (which the resampling already used: a
+deliberately sharpened update, see :meth:`ParticleFilter._reseed`). A single confident
+wrong match is not enough to trigger it; a kidnapped cart is.
 
 The initial particles are drawn around the first frame's candidates with
 ``init_sigma_m`` / ``init_sigma_heading_deg`` (and ``init_map_frac`` of them over the map).
@@ -230,18 +230,25 @@ class ParticleFilter:
 
     def _reseed(self, terms: FrameTerms, i: int, X: np.ndarray, logw: np.ndarray, ll: np.ndarray, n_new: int,
                 rng, sig_h: float) -> tuple[np.ndarray, np.ndarray]:
-        """Sensor resetting on frame i: resample the predicted set by its weights before
-        this frame (``logw``), re-draw ``n_new`` particles from the frame's candidates,
-        and weight every particle once by this frame's likelihood (``ll``: the
-        survivors' is already known). Returns the particles and their normalised weights."""
+        """Sensor resetting on frame i: resample the particles by their posterior weights
+        (``logw + ll``: the frame's likelihood ``ll`` already applied), re-draw ``n_new``
+        of them from the frame's candidates, and weight the whole new set by the frame's
+        likelihood. Returns the particles and their normalised weights.
+
+        The frame's likelihood is thus counted twice on a re-seed frame (the survivors
+        were drawn by it, the new particles from its candidates, and all are weighted by
+        it again): a deliberately sharpened update that commits a lost filter to the
+        frame's best-explained poses. Counting it once was measured worse on the
+        synthetic store's leave-one-video-out (evaluation/results_tracker_speed.md:
+        pooled mean error 0.38 m -> 0.65 m with uniform weights after the re-draw,
+        0.70 m with survivors drawn by their prior weights), so it stays, stated here."""
         P = len(X)
-        idx = _resample(np.exp(logw - logw.max()))
-        X = X[idx]
-        ll = ll[idx]
+        lw = logw + ll
+        X = X[_resample(np.exp(lw - lw.max()))]
         repl = rng.choice(P, n_new, replace=False)
         X[repl] = self._from_candidates(terms, i, n_new, rng, self.cfg.pf.reseed_sigma_m, sig_h)
-        ll[repl] = self._log_weight(terms, i, X[repl, :2], X[repl, 2])
-        w = np.exp(ll - ll.max())
+        lw = self._log_weight(terms, i, X[:, :2], X[:, 2])
+        w = np.exp(lw - lw.max())
         return X, w / w.sum()
 
     def track(self, measurements: Measurements) -> Trajectory:
