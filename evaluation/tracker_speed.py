@@ -120,9 +120,10 @@ def long_rows(root: Path, lengths, trackers, timeout_s: float) -> str:
 
 
 def error_table(md: str) -> dict:
-    """(video, method) -> the row's cells, from a benchmark results file's error table."""
+    """(video, method) -> the row's cells, from the error table of a benchmark results
+    file (``results.md``) or of its ``benchmark_artifacts/evaluate.md``."""
     out = {}
-    lines = md.split("## Errors per video")[1].splitlines()
+    lines = md.splitlines()  # the first table with a "| video | method |" header
     header = None
     for ln in lines:
         if ln.startswith("| video |"):
