@@ -82,6 +82,45 @@ def speed_rows(roots: dict[str, Path], seq_file: Path, n: int, trackers, repeats
     return "\n".join(rows) + "\n"
 
 
+PROFILE_CHILD = r"""
+import cProfile, pickle, pstats, sys
+sys.path.insert(0, sys.argv[1])
+from carttrack.trackers import make_tracker
+meas, ctx = pickle.load(open(sys.argv[2], "rb"))
+groups = {"filterpy systematic_resample": ("resampling.py", "systematic_resample"),
+          "gtsam Levenberg-Marquardt": ("~", "optimize"), "motion (pf_predict)": ("motion.py", "pf_predict"),
+          "likelihood (FrameTerms.loglik)": ("measurement_models.py", "loglik"),
+          "map prior": ("map_prior.py", "log_prob"), "PF output statistics": ("pf.py", "flush"),
+          "Viterbi start": ("sequence.py", "candidate_sequence"), "EM factors": ("smoother.py", "em_unaries"),
+          "marginals": ("smoother.py", "covariances")}
+for name in sys.argv[3].split(","):
+    tr = make_tracker(name, ctx)
+    pr = cProfile.Profile()
+    pr.enable()
+    tr.track(meas)
+    pr.disable()
+    st = pstats.Stats(pr).stats
+    total = max(v[3] for v in st.values())
+    for g, (f, fn) in groups.items():
+        t = sum(v[3] for k, v in st.items() if k[0].endswith(f) and k[2] == fn)
+        if t > 0:
+            print(name, g.replace(" ", "+"), t, total, flush=True)
+"""
+
+
+def profile_rows(root: Path, seq_file: Path, trackers) -> str:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
+    out = subprocess.run([sys.executable, "-c", PROFILE_CHILD, str(root), str(seq_file), ",".join(trackers)],
+                         capture_output=True, text=True, env=env, cwd=str(root))
+    if out.returncode != 0:
+        raise RuntimeError(f"profile run failed: {out.stderr[-2000:]}")
+    rows = ["| tracker | part | share of the tracker's time (cProfile, cumulative) |", "|---|---|---|"]
+    for line in out.stdout.splitlines():
+        name, part, t, total = line.split()
+        rows.append(f"| {name} | {part.replace('_', ' ')} | {100 * float(t) / float(total):.0f} % |")
+    return "\n".join(rows) + "\n"
+
+
 def line_csv(path: Path, n: int) -> None:
     """Issue 12's repro: a cart at 0.9 m/s along x, one candidate per frame, 3 fps."""
     with open(path, "w") as f:
@@ -196,10 +235,13 @@ def main(argv=None) -> int:
             roots = {"before": args.baseline.resolve(), "after": ROOT} if args.baseline else {"this": ROOT}
             t0 = time.perf_counter()
             table = speed_rows(roots, seq_file, len(meas), trackers, args.repeats)
+            prof = profile_rows(ROOT, seq_file, [t for t in ("pf", "smoother") if t in trackers])
         md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0), measurements precomputed\n\n"
                + (f"before: `{args.baseline}`; after: this checkout. " if args.baseline else "")
                + f"Median of {args.repeats} runs per checkout, the checkouts alternating "
-               f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n")
+               f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n"
+               + "Where the time goes now (this checkout, one profiled run; parts overlap where one calls "
+               "another, e.g. the smoother's PF start):\n\n" + prof + "\n")
         print(table, flush=True)
     if "long" not in skip:
         lengths = [int(x) for x in args.lengths.split(",") if x]
