@@ -117,7 +117,7 @@ def profile_rows(root: Path, seq_file: Path, trackers) -> str:
     rows = ["| tracker | part | share of the tracker's time (cProfile, cumulative) |", "|---|---|---|"]
     for line in out.stdout.splitlines():
         name, part, t, total = line.split()
-        rows.append(f"| {name} | {part.replace('_', ' ')} | {100 * float(t) / float(total):.0f} % |")
+        rows.append(f"| {name} | {part.replace('+', ' ')} | {100 * float(t) / float(total):.0f} % |")
     return "\n".join(rows) + "\n"
 
 
