@@ -70,14 +70,15 @@ def speed_rows(roots: dict[str, Path], seq_file: Path, n: int, trackers, repeats
     tags = list(roots)
     head = "| tracker | " + " | ".join(f"{t}: frames/s (wall) | {t}: frames/s (CPU)" for t in tags)
     if len(tags) == 2:
-        head += f" | speed-up ({tags[1]} / {tags[0]}, wall)"
-    rows = [head + " |", "|" + "---|" * (1 + 2 * len(tags) + (len(tags) == 2))]
+        head += f" | speed-up ({tags[1]} / {tags[0]}, wall) | speed-up (CPU)"
+    rows = [head + " |", "|" + "---|" * (1 + 2 * len(tags) + 2 * (len(tags) == 2))]
     for name in trackers:
         cells = []
         for t in tags:
             cells += [f"{n / statistics.median(wall[t, name]):.0f}", f"{n / statistics.median(cpu[t, name]):.0f}"]
         if len(tags) == 2:
             cells.append(f"{statistics.median(wall[tags[0], name]) / statistics.median(wall[tags[1], name]):.2f}x")
+            cells.append(f"{statistics.median(cpu[tags[0], name]) / statistics.median(cpu[tags[1], name]):.2f}x")
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
@@ -88,7 +89,7 @@ sys.path.insert(0, sys.argv[1])
 from carttrack.trackers import make_tracker
 meas, ctx = pickle.load(open(sys.argv[2], "rb"))
 groups = {"filterpy systematic_resample": ("resampling.py", "systematic_resample"),
-          "gtsam Levenberg-Marquardt": ("~", "optimize"), "motion (pf_predict)": ("motion.py", "pf_predict"),
+          "gtsam Levenberg-Marquardt": ("~", "<built-in method gtsam.gtsam.optimize>"), "motion (pf_predict)": ("motion.py", "pf_predict"),
           "likelihood (FrameTerms.loglik)": ("measurement_models.py", "loglik"),
           "map prior": ("map_prior.py", "log_prob"), "PF output statistics": ("pf.py", "flush"),
           "Viterbi start": ("sequence.py", "candidate_sequence"), "EM factors": ("smoother.py", "em_unaries"),

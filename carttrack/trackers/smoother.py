@@ -273,9 +273,6 @@ class SmootherTracker:
         params.setRelativeErrorTol(1e-4)
         params.setAbsoluteErrorTol(1e-4)
         params.setOrdering(elimination_ordering(n))  # a chain: no fill-in, no COLAMD per solve
-        # the same factorisation as the default multifrontal Cholesky, with less bookkeeping on a chain
-        # (identical estimates on the speed sequence, about 15 % less time)
-        params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
         rounds = 0
         converged = False
         values = _values(est)
