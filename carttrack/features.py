@@ -47,18 +47,40 @@ def read_image_rgb(path: Path, name: str | None = None, size_wh=IMAGE_SIZE_WH) -
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
+BACKENDS = ("onnx", "torch")
+
+
 class EfficientNetLite0:
-    """EfficientNet-Lite0 (ImageNet) global descriptor, 1280-D, L2-normalised."""
+    """EfficientNet-Lite0 (ImageNet) global descriptor, 1280-D, L2-normalised.
+
+    ``backend`` runs the forward pass: ``"onnx"`` (default: ONNX Runtime on the model
+    exported and verified once into ``cache_dir``, see :mod:`carttrack.inference`) or
+    ``"torch"`` (eager PyTorch; :meth:`model` and :meth:`feature_maps` are always torch,
+    for what trains). Both give the same descriptors within float tolerance (checked at
+    export), so the cache key (:attr:`params`) does not name the backend.
+    ``batch_size`` and ``threads`` default to the layout measured fastest per backend
+    (``evaluation/results_speed.md``).
+    """
 
     name = "effnet-lite0"
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
+    DEFAULT_LAYOUT = {"torch": (32, None), "onnx": (8, 2)}  # backend -> (batch size, threads)
 
-    def __init__(self, batch_size: int = 32, size_wh=IMAGE_SIZE_WH, threads: int | None = None):
-        self.batch_size = int(batch_size)
+    def __init__(self, batch_size: int | None = None, size_wh=IMAGE_SIZE_WH, threads: int | None = None,
+                 backend: str = "onnx", cache_dir: Path | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+        bs, th = self.DEFAULT_LAYOUT[backend]
+        self.backend = backend
+        self.batch_size = int(batch_size or bs)
+        if self.batch_size < 1:
+            raise ValueError("batch_size must be at least 1")
         self.size_wh = tuple(size_wh)
-        self.threads = threads
+        self.threads = threads if threads is not None else th
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self._model = None
+        self._session = None
         self._weights = None
 
     def _weights_path(self) -> str:
@@ -69,7 +91,7 @@ class EfficientNetLite0:
     def params(self) -> dict:
         if self._weights is None:
             self._weights = file_sha256(self._weights_path())[:16]
-        # batch size does not change the output (eval mode), so it is not part of the key
+        # batch size, threads and backend do not change the output, so they are not part of the key
         return {"model": "efficientnet-lite0", "weights": self._weights, "size_wh": list(self.size_wh),
                 "norm": [self.MEAN, self.STD], "pool": "avg", "l2": True, "v": 1}
 
@@ -77,13 +99,20 @@ class EfficientNetLite0:
         if self._model is None:
             import torch
             from efficientnet_lite_pytorch import EfficientNet
-            if self.threads:
+            if self.backend == "torch" and self.threads:
                 torch.set_num_threads(self.threads)
             with contextlib.redirect_stdout(io.StringIO()):  # the package prints on load
                 m = EfficientNet.from_pretrained("efficientnet-lite0", weights_path=self._weights_path())
             m.eval()
             self._model = m
         return self._model
+
+    def session(self):
+        """The ONNX Runtime session (exported and verified on first use)."""
+        if self._session is None:
+            from .inference import load_or_export
+            self._session = load_or_export(self, self.cache_dir, self.threads)
+        return self._session
 
     def feature_maps(self, batch_rgb: np.ndarray):
         """(B, H, W, 3) uint8 RGB -> torch tensor (B, 1280, h, w)."""
@@ -94,18 +123,24 @@ class EfficientNetLite0:
         with torch.inference_mode():
             return self.model().extract_features((x - mean) / std)
 
+    def pooled(self, batch_rgb: np.ndarray) -> np.ndarray:
+        """(B, H, W, 3) uint8 RGB -> (B, 1280) float32 average-pooled descriptors (not normalised)."""
+        if self.backend == "onnx":
+            from .inference import run_session
+            return run_session(self.session(), batch_rgb)
+        return self.feature_maps(batch_rgb).mean(dim=(2, 3)).numpy()
+
     def extract(self, image_paths, names=None, progress=False) -> np.ndarray:
         from tqdm.auto import tqdm
         names = list(names) if names is not None else [Path(p).name for p in image_paths]
         out = np.empty((len(image_paths), 1280), np.float32)
         bs = self.batch_size
-        with tqdm(total=len(image_paths), desc=f"features {self.name}", unit="img",
+        with tqdm(total=len(image_paths), desc=f"features {self.name} ({self.backend})", unit="img",
                   disable=not progress, leave=False) as bar:
             for s in range(0, len(image_paths), bs):
                 batch = np.stack([read_image_rgb(p, n, self.size_wh)
                                   for p, n in zip(image_paths[s:s + bs], names[s:s + bs])])
-                f = self.feature_maps(batch).mean(dim=(2, 3)).numpy()
-                out[s:s + bs] = f
+                out[s:s + bs] = self.pooled(batch)
                 bar.update(len(batch))
         out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
         return out

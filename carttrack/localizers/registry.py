@@ -15,7 +15,9 @@ svr-posenet    regression  RBF SVRs on PoseNet's internal features, K=1 + covari
 Trained localizers are fitted on the reference videos only and cache their models
 under ``cache_dir/models``. Extra keyword options go to the localizer's config (for
 ``svr-*``: keys of :class:`carttrack.localizers.svr.SVRConfig` go to the SVRs, the
-rest to the feature model).
+rest to the feature model). Every localizer but ``fisher`` takes ``backend``
+(``onnx`` or ``torch``: how the EfficientNet-Lite0 forward runs); ``cnn`` also takes
+``index`` (:class:`carttrack.localizers.retrieval.IndexSpec`).
 """
 from __future__ import annotations
 
@@ -37,12 +39,15 @@ def make_localizer(name: str, cache_dir: Path | None, k: int = 10, progress: boo
     if name == "fisher":
         from .fisher import FisherLocalizer
         return FisherLocalizer(cache_dir, k=k, name=name, seed=seed, progress=progress, **options)
-    store = FeatureStore(EfficientNetLite0(), cache_dir, progress)
+    # backend: "onnx" (default) or "torch" for the CNN forward; same descriptors, same cache key
+    store = FeatureStore(EfficientNetLite0(backend=options.pop("backend", "onnx"), cache_dir=cache_dir),
+                         cache_dir, progress)
     if name == "cnn":
-        from .retrieval import RetrievalLocalizer
+        from .retrieval import DEFAULT_INDEX, RetrievalLocalizer
+        index = options.pop("index", DEFAULT_INDEX)  # "exact" or a compact IndexSpec name
         if options:
-            raise ValueError(f"localizer cnn takes no options (got {', '.join(options)})")
-        return RetrievalLocalizer(store, k=k, name="cnn")
+            raise ValueError(f"localizer cnn takes only the options backend and index (got {', '.join(options)})")
+        return RetrievalLocalizer(store, k=k, name="cnn", index=index, seed=seed)
     if name == "triplet":
         from .triplet import TripletLocalizer
         return TripletLocalizer(store, k=k, name=name, seed=seed, cache_dir=cache_dir, progress=progress, **options)

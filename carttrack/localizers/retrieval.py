@@ -3,10 +3,16 @@
 Similarity is the cosine similarity of L2-normalised global descriptors. The
 paper's sequential baseline, :func:`temporal_constraint`, searches only the
 references within ``radius_m`` (4 m) of the previous estimate.
+
+The reference descriptors are held exactly (:class:`RetrievalIndex`, float32) or
+compactly (:class:`CompactIndex`, see :class:`IndexSpec`): PCA fitted on the
+reference set only, then float16 or product-quantized (faiss) codes; similarities are
+those of the reconstructed references, so scores stay cosines on the same scale.
 """
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +74,125 @@ class RetrievalIndex:
                             sim.astype(float), np.ones(idx.shape, bool), None, idx, source)
 
 
+DEFAULT_INDEX = "exact"
+_SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)))$")
+
+
+@dataclass(frozen=True)
+class IndexSpec:
+    """How the reference descriptors are stored, by name: ``exact`` (float32),
+    ``f16`` (float16), ``pcaD-f16`` (PCA to D dimensions, float16), ``pqM``
+    (product quantization, M bytes per frame, faiss) or ``pcaD-pqM``."""
+
+    name: str
+
+    def __post_init__(self):
+        m = _SPEC.match(self.name)
+        if not m:
+            raise ValueError(f"unknown index {self.name!r}: use exact, f16, pcaD-f16, pqM or pcaD-pqM "
+                             "(e.g. pca256-f16, pq64)")
+        if self.pca_dim == 0 or self.pq_m == 0:
+            raise ValueError(f"index {self.name!r}: dimensions must be positive")
+
+    @property
+    def pca_dim(self) -> int | None:
+        d = _SPEC.match(self.name).group("dim")
+        return int(d) if d else None
+
+    @property
+    def pq_m(self) -> int | None:
+        m = _SPEC.match(self.name).group("m")
+        return int(m) if m else None
+
+    @property
+    def exact(self) -> bool:
+        return self.name == "exact"
+
+
+def _import_faiss():
+    try:
+        import faiss
+    except ImportError:
+        from ..errors import ConfigError
+        raise ConfigError("a product-quantized index (pqM) needs faiss: pip install faiss-cpu") from None
+    return faiss
+
+
+@dataclass
+class CompactIndex(RetrievalIndex):
+    """Reference descriptors as compact codes (``features``: float16 (M, d) or PQ
+    uint8 (M, m)), optionally after a PCA fitted on the references. A reference is
+    reconstructed as ``mean + components.T @ decode(code)``; the similarity to a
+    query q is ``q . mean + (components q) . decode(code)``, computed over blocks of
+    references (bounded memory)."""
+
+    spec: IndexSpec | None = None
+    mean: np.ndarray | None = None        # (D,) float32, with PCA
+    components: np.ndarray | None = None  # (d, D) float32, with PCA
+    pq: object | None = None              # faiss.ProductQuantizer, with PQ
+    block: int = 2048
+
+    @classmethod
+    def from_exact(cls, index: RetrievalIndex, spec: IndexSpec, seed: int = 0) -> "CompactIndex":
+        X = index.features
+        mean = comps = pq = None
+        if spec.pca_dim is not None:
+            from sklearn.decomposition import PCA
+            d = min(spec.pca_dim, X.shape[1], len(X))
+            pca = PCA(n_components=d, svd_solver="covariance_eigh", random_state=seed).fit(X)
+            mean, comps = pca.mean_.astype(np.float32), pca.components_.astype(np.float32)
+            X = (X - mean) @ comps.T
+        X = np.ascontiguousarray(X, np.float32)
+        if spec.pq_m is not None:
+            faiss = _import_faiss()
+            if X.shape[1] % spec.pq_m:
+                raise ValueError(f"index {spec.name}: {X.shape[1]} dimensions do not split into {spec.pq_m} parts")
+            nbits = 8 if len(X) >= 256 else max(1, int(np.log2(max(len(X), 2))))
+            pq = faiss.ProductQuantizer(X.shape[1], spec.pq_m, nbits)
+            pq.cp.seed = int(seed)
+            pq.cp.max_points_per_centroid = 10 ** 6  # no subsampling, no warning
+            pq.verbose = False
+            pq.train(X)
+            codes = pq.compute_codes(X)
+        else:
+            codes = X.astype(np.float16)
+        out = cls(codes, index.pos_m, index.heading_rad, index.names, index.video,
+                  spec=spec, mean=mean, components=comps, pq=pq)
+        log.info("index %s: %d references, %.2f MiB (exact: %.2f MiB)", spec.name, len(out),
+                 out.nbytes / 2 ** 20, index.nbytes / 2 ** 20)
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        extra = sum(a.nbytes for a in (self.mean, self.components) if a is not None)
+        if self.pq is not None:
+            extra += int(self.pq.M * self.pq.ksub * self.pq.dsub * 4)  # the codebooks, float32
+        return super().nbytes + int(extra)
+
+    def _decode(self, codes: np.ndarray) -> np.ndarray:
+        if self.pq is not None:
+            return self.pq.decode(np.ascontiguousarray(codes))
+        return codes.astype(np.float32)
+
+    def similarity(self, query: np.ndarray) -> np.ndarray:
+        q = np.asarray(query, np.float32)
+        qp = q if self.components is None else q @ self.components.T
+        out = np.empty((len(q), len(self)), np.float32)
+        for s in range(0, len(self), self.block):
+            out[:, s:s + self.block] = qp @ self._decode(self.features[s:s + self.block]).T
+        if self.mean is not None:
+            out += (q @ self.mean)[:, None]
+        return out
+
+
+def build_index(videos: list[Video], features: list[np.ndarray], index: str = DEFAULT_INDEX,
+                seed: int = 0) -> RetrievalIndex:
+    """The reference index of ``videos`` stored as ``index`` (an :class:`IndexSpec` name)."""
+    spec = IndexSpec(index)
+    exact = RetrievalIndex.from_videos(videos, features)
+    return exact if spec.exact else CompactIndex.from_exact(exact, spec, seed)
+
+
 class RetrievalSearch:
     """The search every retrieval localizer shares: subclasses set ``index``, ``k`` and
     ``source`` in ``fit`` and implement ``query_features(video)``."""
@@ -97,22 +222,26 @@ class RetrievalSearch:
 class RetrievalLocalizer(RetrievalSearch):
     """Nearest-neighbour retrieval on global features (the paper's 1-NN)."""
 
-    def __init__(self, store: FeatureStore, k: int = 10, name: str = "cnn"):
+    def __init__(self, store: FeatureStore, k: int = 10, name: str = "cnn", index: str = DEFAULT_INDEX,
+                 seed: int = 0):
         if k < 1:
             raise ValueError("k must be at least 1")
         self.store = store
         self.k = int(k)
         self.name = name
+        self.index_spec = IndexSpec(index)
+        self.seed = int(seed)
         self.index: RetrievalIndex | None = None
 
     @property
     def source(self) -> str:
         from ..cache import stable_hash
-        return f"retrieval:{self.store.extractor.name}-{stable_hash(self.store.extractor.params)}"
+        src = f"retrieval:{self.store.extractor.name}-{stable_hash(self.store.extractor.params)}"
+        return src if self.index_spec.exact else f"{src}/{self.index_spec.name}"
 
     def fit(self, reference: list[Video]) -> "RetrievalLocalizer":
         feats = [self.store.video_features(v) for v in reference]
-        self.index = RetrievalIndex.from_videos(reference, feats)
+        self.index = build_index(reference, feats, self.index_spec.name, self.seed)
         return self
 
     def query_features(self, video: Video) -> np.ndarray:

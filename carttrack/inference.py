@@ -1,0 +1,171 @@
+"""EfficientNet-Lite0's global descriptor on ONNX Runtime.
+
+The PyTorch model (:class:`carttrack.features.EfficientNetLite0`, which also serves
+everything that trains) is exported once per (weights hash, image size, opset, torch
+and onnxruntime versions) with ``torch.onnx.export`` (the TorchScript exporter,
+``dynamo=False``: it needs only the ``onnx`` package) into
+``CACHE/models/onnx/<key>.onnx``, written atomically. The exported graph takes the
+uint8 RGB batch (B, H, W, 3) and returns the average-pooled 1280-D descriptor (before
+the L2 normalisation, which the extractor does for both backends).
+
+An export is accepted only if ONNX Runtime reproduces the PyTorch descriptors on a
+seeded verification batch within :data:`VERIFY_ATOL` (on the L2-normalised
+descriptors); only then is it written to the cache, and only then do the cached
+features keep the extractor's key (the key does not name the backend). Anything else
+is a :class:`ModelExportError`, one line.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cache import atomic_write_bytes, stable_hash
+from .errors import CarttrackError
+
+log = logging.getLogger(__name__)
+
+OPSET = 17
+VERIFY_ATOL = 1e-4  # max |ORT - torch| over the L2-normalised descriptors of the verification batch
+VERIFY_IMAGES = 6
+_VERIFIED: dict[str, bytes] = {}  # model key -> verified ONNX bytes, for runs without a cache (one export per process)
+
+
+class ModelExportError(CarttrackError):
+    """The ONNX model could not be exported, loaded or verified against PyTorch."""
+
+
+@dataclass(frozen=True)
+class OrtLayout:
+    """How ONNX Runtime runs: intra-op threads (None = onnxruntime's default, every core)
+    and images per call."""
+
+    threads: int | None = 2
+    batch_size: int = 8
+
+
+def model_key(extractor_params: dict) -> str:
+    """Cache key of the exported model: the extractor's params (weights hash, size,
+    normalisation), the opset and the exporter / runtime versions."""
+    # torch's version without importing torch (a cached model needs no torch at all)
+    from importlib.metadata import version
+
+    import onnxruntime
+    return stable_hash({"extractor": extractor_params, "opset": OPSET, "torch": version("torch"),
+                        "onnxruntime": onnxruntime.__version__, "graph": "uint8-nhwc-avgpool", "v": 1})
+
+
+def verification_batch(size_wh) -> np.ndarray:
+    """Seeded uint8 RGB images: noise, smooth gradients and flat frames (B, H, W, 3)."""
+    w, h = size_wh
+    rng = np.random.default_rng(20181)
+    noise = rng.integers(0, 256, (2, h, w, 3), dtype=np.uint8)
+    yy, xx = np.mgrid[0:h, 0:w]
+    grad = np.stack([(xx * 255 // max(w - 1, 1)), (yy * 255 // max(h - 1, 1)), (xx + yy) % 256], -1)
+    blocks = np.kron(rng.integers(0, 256, (h // 8 + 1, w // 8 + 1, 3)), np.ones((8, 8, 1)))[:h, :w]
+    flat = [np.full((h, w, 3), v) for v in (0, 128, 255)]
+    imgs = np.stack([*noise, grad, blocks, *flat]).astype(np.uint8)
+    return imgs[:VERIFY_IMAGES]
+
+
+def _l2(x: np.ndarray) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def export_onnx(extractor) -> bytes:
+    """The extractor's torch model as ONNX bytes (uint8 NHWC in, pooled 1280-D out)."""
+    try:
+        import torch
+
+        model = extractor.model()
+        mean = torch.tensor(extractor.MEAN).view(1, 3, 1, 1) * 255.0
+        std = torch.tensor(extractor.STD).view(1, 3, 1, 1) * 255.0
+
+        class Descriptor(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.net = model
+                self.register_buffer("mean", mean)
+                self.register_buffer("std", std)
+
+            def forward(self, images):
+                x = images.permute(0, 3, 1, 2).float()
+                return self.net.extract_features((x - self.mean) / self.std).mean(dim=(2, 3))
+
+        w, h = extractor.size_wh
+        dummy = torch.zeros((2, h, w, 3), dtype=torch.uint8)
+        buf = io.BytesIO()
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()), torch.inference_mode():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(Descriptor().eval(), (dummy,), buf, dynamo=False, opset_version=OPSET,
+                              input_names=["images"], output_names=["descriptor"],
+                              dynamic_axes={"images": {0: "batch"}, "descriptor": {0: "batch"}})
+        return buf.getvalue()
+    except ModelExportError:
+        raise
+    except Exception as e:  # the exporter raises many types; one line names the cause
+        raise ModelExportError(f"cannot export {extractor.name} to ONNX (opset {OPSET}): "
+                               f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+
+
+def make_session(model: bytes | str | Path, threads: int | None):
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    if threads:
+        so.intra_op_num_threads = int(threads)
+        so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    src = str(model) if isinstance(model, (str, Path)) else model
+    return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])
+
+
+def run_session(session, batch_rgb: np.ndarray) -> np.ndarray:
+    return session.run(None, {"images": np.ascontiguousarray(batch_rgb, np.uint8)})[0]
+
+
+def verify(session, extractor, atol: float = VERIFY_ATOL) -> float:
+    """Max |ORT - torch| over the L2-normalised descriptors of the verification batch;
+    :class:`ModelExportError` if it exceeds ``atol``."""
+    batch = verification_batch(extractor.size_wh)
+    ref = _l2(extractor.feature_maps(batch).mean(dim=(2, 3)).numpy())
+    got = _l2(run_session(session, batch))
+    diff = float(np.max(np.abs(got - ref))) if got.shape == ref.shape else float("inf")
+    if not diff <= atol:
+        raise ModelExportError(f"ONNX Runtime output of {extractor.name} differs from PyTorch by {diff:.3g} "
+                               f"(> {atol:g}) on the verification batch: export rejected")
+    return diff
+
+
+def load_or_export(extractor, cache_dir: Path | None, threads: int | None):
+    """An ONNX Runtime session for ``extractor``: the verified model from the cache,
+    else exported, verified and (with a cache) written atomically."""
+    key = f"{extractor.name}-{model_key(extractor.params)}"
+    path = None
+    if key in _VERIFIED and cache_dir is None:
+        return make_session(_VERIFIED[key], threads)
+    if cache_dir is not None:
+        path = Path(cache_dir) / "models" / "onnx" / f"{key}.onnx"
+        if path.is_file():
+            try:
+                return make_session(path, threads)
+            except Exception as e:  # a damaged file: export again
+                log.warning("unreadable ONNX model %s (%s): exporting again", path, type(e).__name__)
+    log.info("exporting %s to ONNX (opset %d)", extractor.name, OPSET)
+    data = export_onnx(extractor)
+    try:
+        session = make_session(data, threads)
+    except Exception as e:
+        raise ModelExportError(f"ONNX Runtime cannot load the exported {extractor.name}: "
+                               f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+    diff = verify(session, extractor)
+    log.info("ONNX export verified: max |ORT - torch| = %.2g", diff)
+    _VERIFIED[key] = data
+    if path is not None:
+        atomic_write_bytes(path, data)
+        log.info("ONNX model written to %s", path)
+    return session
