@@ -1,0 +1,379 @@
+#!/usr/bin/env python3
+"""Speed and memory of carttrack on the real EgoCart data (issue 17), and the compact
+reference index measured side by side with the exact one.
+
+Sections (``--sections``, any subset, in this order):
+
+* ``index``: every index variant (exact float32, float16, PCA + float16, faiss PQ),
+  leave-one-video-out over the labelled videos (cnn, no tracker): per-frame position
+  error pooled and per video, bytes, fit and search time.
+* ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
+* ``stages``: each stage's time per frame on the same frames of the query video, in one
+  process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
+  default compact index), calibration pairs, tracker, writing. More stages: add a
+  function to :data:`STAGES` with :func:`stage`.
+* ``run``: end to end ``carttrack run VIDEO`` (default 4: the video whose features are
+  *not* cached, against cached reference features) under ``/usr/bin/time -v``: frames/s
+  and peak memory.
+* ``first``: ``carttrack run VIDEO --cache EMPTY`` from an empty cache (model export,
+  every reference and query feature, calibration, tracker): minutes and peak memory.
+
+Each section writes ``evaluation/speed_artifacts/SECTION.md`` (with its own command,
+machine and date) and ``results_speed.md`` is assembled from every section present,
+so one section can be rerun alone.
+
+usage: python evaluation/speed_benchmark.py [--data ../shared/egocart] [--sections index,layout,stages,run,first]
+       [--video 4] [--tracker smoother] [--frames 512]
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+from benchmark import machine  # noqa: E402
+
+from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
+from carttrack.data import load_dataset  # noqa: E402
+from carttrack.evaluation import lovo_folds, reference_for, stats_from_errors  # noqa: E402
+from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  # noqa: E402
+from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
+from carttrack.pose import position_error_m  # noqa: E402
+
+SECTIONS = ("index", "layout", "stages", "run", "first")
+ARTIFACTS = HERE / "speed_artifacts"
+INDEX_VARIANTS = ("exact", "f16", "pca512-f16", "pca384-f16", "pca256-f16", "pca128-f16", "pq64", "pq128",
+                  "pca256-pq64", "pca256-pq32")
+TITLES = {"index": "Compact reference index", "layout": "CNN thread and batch layout",
+          "stages": "Time per stage", "run": "End to end: a new video against cached references",
+          "first": "End to end: first run from an empty cache"}
+FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
+
+
+def header(title: str, argv) -> str:
+    return (f"## {title}\n\n- command: `python evaluation/speed_benchmark.py {' '.join(argv)}`\n"
+            f"- machine: {machine()}; **shared with three other jobs running at the same time** "
+            f"(load average at start {os.getloadavg()[0]:.1f}): absolute times are disturbed, compare rows of "
+            "the same table (same run, same frames)\n"
+            f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}\n\n")
+
+
+# ---------------------------------------------------------------------------- index
+
+def index_section(ds, cache: Path, variants, k: int) -> str:
+    store = FeatureStore(EfficientNetLite0(cache_dir=cache), cache)
+    feats = {v: store.video_features(ds.video(v)) for v in ds.labelled_ids}
+    rows, per_video = [], {}
+    for name in variants:
+        pe_all, fit_s, search_s, n_q, nbytes, n_ref = [], 0.0, 0.0, 0, [], []
+        for video, refs in lovo_folds(ds):
+            t0 = time.perf_counter()
+            index = build_index(refs, [feats[r.video_id] for r in refs], name)
+            fit_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            idx, _ = index.top_k(feats[video.video_id], k)
+            search_s += time.perf_counter() - t0
+            n_q += len(video)
+            pe = position_error_m(index.pos_m[idx[:, 0]], video.pos_m)
+            pe_all.append(pe)
+            per_video[(name, video.video_id)] = pe
+            nbytes.append(index.nbytes)
+            n_ref.append(len(index))
+        pe = np.concatenate(pe_all)
+        # bytes per 13,000 frames: the per-frame part scaled, the fixed part (PCA, codebooks) once
+        per_frame = (nbytes[0] - nbytes[1]) / (n_ref[0] - n_ref[1]) if n_ref[0] != n_ref[1] else nbytes[0] / n_ref[0]
+        fixed = nbytes[0] - per_frame * n_ref[0]
+        rows.append((name, stats_from_errors(pe, np.zeros_like(pe)), per_frame, fixed,
+                     (fixed + per_frame * FRAMES_PER_STORE) / 1e6, fit_s / len(nbytes), 1e3 * search_s / n_q))
+    base = rows[0][1]["pe_mean"] if rows and rows[0][0] == "exact" else None
+    out = [f"Leave-one-video-out over videos {','.join(map(str, ds.labelled_ids))} (cnn, no tracker, top-1 "
+           f"of a top-{k} search); the index of each fold is fitted on that fold's reference videos only. "
+           f"Size: bytes per reference frame (codes + pose), fixed bytes (PCA mean and components, PQ "
+           f"codebooks, float32), and the total for {FRAMES_PER_STORE:,} frames (target <= 16 MB). "
+           "Loss: pooled mean position error relative to exact (target <= 5 %).\n",
+           "| index | mean pos err (m) | median (m) | p95 (m) | >2 m | loss vs exact | bytes/frame | fixed bytes | "
+           f"MB per {FRAMES_PER_STORE:,} frames | fit s/fold | search ms/frame | targets |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s, pf, fx, mb, fit, srch in rows:
+        loss = (s["pe_mean"] / base - 1) if base else float("nan")
+        ok = "size ok" if mb <= 16 else "size MISSED"
+        ok += ", accuracy ok" if loss <= 0.05 else ", accuracy MISSED"
+        out.append(f"| {name}{' (default)' if name == DEFAULT_INDEX else ''} | {s['pe_mean']:.3f} | "
+                   f"{s['pe_median']:.3f} | {s['pe_p95']:.3f} | {100 * s['frac_pe_over_2m']:.2f} % | "
+                   f"{100 * loss:+.1f} % | {pf:.0f} | {fx:,.0f} | {mb:.1f} | {fit:.2f} | {srch:.3f} | {ok} |")
+    out.append("\nPer video: mean / median position error (m)\n")
+    vids = list(ds.labelled_ids)
+    out.append("| index | " + " | ".join(f"video {v}" for v in vids) + " |")
+    out.append("|---|" + "---|" * len(vids))
+    for name, *_ in rows:
+        out.append(f"| {name} | " + " | ".join(f"{per_video[(name, v)].mean():.3f} / "
+                                                f"{np.median(per_video[(name, v)]):.3f}" for v in vids) + " |")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- layout
+
+def images_per_s(ex: EfficientNetLite0, batch: np.ndarray, n_images: int) -> float:
+    ex.pooled(batch[:ex.batch_size])  # warm up
+    n, t0 = 0, time.perf_counter()
+    while n < n_images:
+        ex.pooled(batch[:ex.batch_size])
+        n += ex.batch_size
+    return n / (time.perf_counter() - t0)
+
+
+def layout_section(ds, cache: Path, video_id: int, n_images: int) -> str:
+    v = ds.video(video_id)
+    batch = np.stack([read_image_rgb(p, n) for p, n in zip(v.image_paths[:32], v.names[:32])])
+    out = [f"ONNX Runtime (CPU provider) images/s by intra-op threads and batch size, {n_images} images "
+           f"each, real frames of video {video_id}; PyTorch eager in the same run.\n",
+           "| backend | threads | batch 1 | batch 4 | batch 8 | batch 16 | batch 32 |", "|---|---|---|---|---|---|---|"]
+    for backend, threads in (("onnx", 1), ("onnx", 2), ("torch", 2)):
+        cells = []
+        for bs in (1, 4, 8, 16, 32):
+            ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache)
+            cells.append(f"{images_per_s(ex, batch, n_images):.0f}")
+        out.append(f"| {backend} | {threads} | " + " | ".join(cells) + " |")
+    out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- stages
+
+StageFn = Callable[[dict], tuple[float, int, str]]
+STAGES: list[tuple[str, StageFn]] = []
+
+
+def stage(name: str):
+    """Register a stage: ``fn(ctx) -> (seconds, frames, note)``; ``ctx`` holds the dataset,
+    cache, query video, frames, and what earlier stages left (e.g. ``ctx["images"]``)."""
+    def deco(fn: StageFn) -> StageFn:
+        STAGES.append((name, fn))
+        return fn
+    return deco
+
+
+def _timed(fn, *a):
+    t0 = time.perf_counter()
+    r = fn(*a)
+    return time.perf_counter() - t0, r
+
+
+@stage("image decode (cv2.imread, RGB)")
+def _decode(ctx):
+    v, n = ctx["video"], ctx["n"]
+    secs, imgs = _timed(lambda: np.stack([read_image_rgb(p, nm) for p, nm in zip(v.image_paths[:n], v.names[:n])]))
+    ctx["images"] = imgs
+    return secs, n, ""
+
+
+def _cnn(ctx, backend):
+    ex = EfficientNetLite0(backend=backend, cache_dir=ctx["cache"])
+    imgs = ctx["images"]
+    ex.pooled(imgs[:ex.batch_size])  # load / warm up: not timed
+    t0 = time.perf_counter()
+    for s in range(0, len(imgs), ex.batch_size):
+        ex.pooled(imgs[s:s + ex.batch_size])
+    return time.perf_counter() - t0, len(imgs), f"batch {ex.batch_size}, threads {ex.threads or 'default'}"
+
+
+@stage("CNN forward, PyTorch eager")
+def _cnn_torch(ctx):
+    return _cnn(ctx, "torch")
+
+
+@stage("CNN forward, ONNX Runtime")
+def _cnn_onnx(ctx):
+    return _cnn(ctx, "onnx")
+
+
+def _retrieval(ctx, index_name):
+    refs, cache = ctx["refs"], ctx["cache"]
+    store = FeatureStore(EfficientNetLite0(cache_dir=cache), cache)
+    feats = [store.video_features(r) for r in refs]
+    fit_s, index = _timed(build_index, refs, feats, index_name)
+    q = ctx["query_features"]
+    secs, _ = _timed(index.top_k, q, ctx["k"])
+    return secs, len(q), f"{len(index)} references, {index.nbytes / 2 ** 20:.1f} MiB, fit {fit_s:.2f} s (once per run)"
+
+
+@stage("retrieval top-10, exact float32")
+def _ret_exact(ctx):
+    return _retrieval(ctx, "exact")
+
+
+@stage("retrieval top-10, default index")
+def _ret_default(ctx):
+    s, n, note = _retrieval(ctx, DEFAULT_INDEX)
+    return s, n, f"{DEFAULT_INDEX}; {note}"
+
+
+@stage("calibration pairs (each reference video against the others), per query frame")
+def _calibration(ctx):
+    from carttrack.pipeline import calibration_pairs
+    secs, pairs = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])
+    ctx["pairs"] = pairs
+    return secs, len(ctx["query"]), f"{len(pairs)} pairs, {sum(len(m) for m, _ in pairs)} frames localized"
+
+
+@stage("tracker (incl. its calibration fit)")
+def _tracker(ctx):
+    from carttrack.localizers.registry import make_localizer
+    from carttrack.trackers import StoreContext, make_tracker
+    refs = ctx["refs"]
+    loc = make_localizer("cnn", ctx["cache"], k=ctx["k"]).fit(refs)
+    meas = loc.localize(ctx["query"])
+    sc = StoreContext(np.concatenate([v.pos_m for v in refs]), np.concatenate([v.heading_rad for v in refs]),
+                      ctx.get("pairs", []), None, 0)
+    secs, traj = _timed(make_tracker(ctx["tracker"], sc).track, meas)
+    ctx["trajectory"] = traj
+    return secs, len(meas), ctx["tracker"]
+
+
+@stage("writing the trajectory CSV")
+def _write(ctx):
+    from carttrack.io import write_trajectory
+    path = Path(tempfile.mkdtemp(prefix="carttrack_speed_")) / "t.csv"
+    secs, _ = _timed(write_trajectory, path, ctx["trajectory"])
+    shutil.rmtree(path.parent)
+    return secs, len(ctx["trajectory"]), ""
+
+
+def stages_section(ds, cache: Path, video_id: int, n_frames: int, k: int, tracker: str) -> str:
+    video = ds.video(video_id)
+    refs = reference_for(ds, video_id)
+    store = FeatureStore(EfficientNetLite0(cache_dir=cache), cache)
+    ctx = {"ds": ds, "cache": cache, "video": video, "query": video, "refs": refs, "k": k, "tracker": tracker,
+           "n": min(n_frames, len(video)), "query_features": store.video_features(video)}
+    out = [f"Query video {video_id} ({len(video)} frames) against videos {','.join(str(r.video_id) for r in refs)} "
+           f"({sum(len(r) for r in refs)} reference frames, features cached). Decode and CNN on the first "
+           f"{ctx['n']} frames; the other stages on the whole video. One process, stages in this order.\n",
+           "| stage | ms per frame | frames | note |", "|---|---|---|---|"]
+    for name, fn in STAGES:
+        secs, n, note = fn(ctx)
+        out.append(f"| {name} | {1e3 * secs / max(n, 1):.3f} | {n} | {note} |")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- end to end
+
+def timed_run(args_list: list[str], cache: Path) -> dict:
+    """``carttrack run ...`` under /usr/bin/time -v: wall seconds, peak RSS, stdout."""
+    cmd = [sys.executable, "-m", "carttrack.cli", "run", *args_list, "--cache", str(cache), "--no-progress"]
+    timer = ["/usr/bin/time", "-v"] if Path("/usr/bin/time").is_file() else []
+    t0 = time.perf_counter()
+    p = subprocess.run(timer + cmd, capture_output=True, text=True, cwd=HERE.parent)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-2000:]}")
+    m = re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr)
+    return {"wall_s": wall, "peak_mb": int(m.group(1)) / 1024 if m else float("nan"), "stdout": p.stdout,
+            "cmd": " ".join(["carttrack", "run", *args_list, "--cache", str(cache), "--no-progress"])}
+
+
+def reference_cache(ds, cache: Path, video_id: int, dest: Path) -> None:
+    """A cache holding only the reference videos' features and the exported model
+    (copied from ``cache``), so the query video is new to it."""
+    ex = EfficientNetLite0(cache_dir=cache)
+    ex.session()  # export once into the source cache if needed
+    src = FeatureStore(ex, cache)
+    dst = FeatureStore(EfficientNetLite0(cache_dir=dest), dest)
+    from carttrack.cache import hash_files
+    for r in reference_for(ds, video_id):
+        src.video_features(r)
+        name = f"{hash_files(r.image_paths, r.names)}.npz"
+        dst.folder().mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src.folder() / name, dst.folder() / name)
+    shutil.copytree(cache / "models" / "onnx", dest / "models" / "onnx", dirs_exist_ok=True)
+
+
+def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool) -> str:
+    n = len(ds.video(video_id))
+    n_ref = sum(len(r) for r in reference_for(ds, video_id))
+    tmp = Path(tempfile.mkdtemp(prefix="carttrack_empty_" if first else "carttrack_refs_"))
+    try:
+        if not first:
+            reference_cache(ds, cache, video_id, tmp)
+        args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
+        r = timed_run(args, tmp)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    errs = [ln for ln in r["stdout"].splitlines() if ln.startswith("errors:")]
+    cmd = re.sub(r"/tmp/carttrack_\w+", "/tmp/TMP", r["cmd"])
+    if first:
+        what = (f"First run from an empty cache: the ONNX export, the features of all {n_ref + n} frames "
+                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`.")
+        target = f"{r['wall_s'] / 60:.2f} min (target <= 2 min: {'ok' if r['wall_s'] <= 120 else 'MISSED'})"
+    else:
+        what = (f"New video {video_id} ({n} frames) against cached reference features ({n_ref} frames) and "
+                f"the cached ONNX model; tracker `{tracker}`, no verification.")
+        fps = n / r["wall_s"]
+        target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
+    return (f"{what}\n\n| command | wall s | result | peak memory (max RSS) |\n|---|---|---|---|\n"
+            f"| `{cmd}` | {r['wall_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
+            f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |\n\n"
+            f"Wall time includes the Python start and the imports. {errs[0] if errs else ''}\n")
+
+
+# ---------------------------------------------------------------------------- main
+
+def assemble() -> str:
+    md = ["# carttrack speed and memory (issue 17)\n",
+          "Written by `python evaluation/speed_benchmark.py`; each section states its own command, machine and "
+          "date. The machine is 2 cores **shared with other jobs**: read ratios within a table.\n"]
+    for s in SECTIONS:
+        p = ARTIFACTS / f"{s}.md"
+        if p.is_file():
+            md.append(p.read_text())
+        else:
+            md.append(f"## {TITLES[s]}\n\n(not run yet)\n")
+    return "\n".join(md)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "egocart")
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--sections", default=",".join(SECTIONS))
+    ap.add_argument("--video", type=int, default=4)
+    ap.add_argument("--tracker", default="smoother")
+    ap.add_argument("--k", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=512, help="frames for the decode and CNN stages")
+    ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
+    ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
+    args = ap.parse_args(argv)
+    cache = args.cache or default_cache_dir()
+    ds = load_dataset(args.data)
+    for s in [x for x in args.sections.split(",") if x]:
+        if s not in SECTIONS:
+            ap.error(f"unknown section {s!r}; choose from {', '.join(SECTIONS)}")
+        if s == "index":
+            body = index_section(ds, cache, args.index_variants.split(","), args.k)
+        elif s == "layout":
+            body = layout_section(ds, cache, args.video, 256)
+        elif s == "stages":
+            body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
+        else:
+            body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"))
+        atomic_write_text(ARTIFACTS / f"{s}.md", header(TITLES[s], argv) + body)
+        print(header(TITLES[s], argv) + body, flush=True)
+    atomic_write_text(args.out, assemble())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
