@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -74,7 +75,7 @@ class RetrievalIndex:
                             sim.astype(float), np.ones(idx.shape, bool), None, idx, source)
 
 
-DEFAULT_INDEX = "exact"
+DEFAULT_INDEX = "pca512-f16"  # measured in evaluation/results_speed.md
 _SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)))$")
 
 
@@ -128,20 +129,20 @@ class CompactIndex(RetrievalIndex):
 
     spec: IndexSpec | None = None
     mean: np.ndarray | None = None        # (D,) float32, with PCA
-    components: np.ndarray | None = None  # (d, D) float32, with PCA
+    components: np.ndarray | None = None  # (d, D) float16, with PCA
     pq: object | None = None              # faiss.ProductQuantizer, with PQ
     block: int = 2048
 
     @classmethod
-    def from_exact(cls, index: RetrievalIndex, spec: IndexSpec, seed: int = 0) -> "CompactIndex":
+    def from_exact(cls, index: RetrievalIndex, spec: IndexSpec, seed: int = 0,
+                   cache_dir: Path | None = None) -> "CompactIndex":
+        """Fit ``spec`` on the references of ``index`` (and nothing else). The PCA is
+        cached in ``cache_dir/models/index``, keyed by the reference descriptors' bytes."""
         X = index.features
         mean = comps = pq = None
         if spec.pca_dim is not None:
-            from sklearn.decomposition import PCA
-            d = min(spec.pca_dim, X.shape[1], len(X))
-            pca = PCA(n_components=d, svd_solver="covariance_eigh", random_state=seed).fit(X)
-            mean, comps = pca.mean_.astype(np.float32), pca.components_.astype(np.float32)
-            X = (X - mean) @ comps.T
+            mean, comps = fit_pca(X, spec.pca_dim, seed, cache_dir)
+            X = (X - mean) @ comps.astype(np.float32).T
         X = np.ascontiguousarray(X, np.float32)
         if spec.pq_m is not None:
             faiss = _import_faiss()
@@ -176,7 +177,7 @@ class CompactIndex(RetrievalIndex):
 
     def similarity(self, query: np.ndarray) -> np.ndarray:
         q = np.asarray(query, np.float32)
-        qp = q if self.components is None else q @ self.components.T
+        qp = q if self.components is None else q @ self.components.astype(np.float32).T
         out = np.empty((len(q), len(self)), np.float32)
         for s in range(0, len(self), self.block):
             out[:, s:s + self.block] = qp @ self._decode(self.features[s:s + self.block]).T
@@ -185,12 +186,42 @@ class CompactIndex(RetrievalIndex):
         return out
 
 
+def fit_pca(X: np.ndarray, dim: int, seed: int = 0, cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of the rows of ``X`` (scikit-learn): mean (D,) float32 and components
+    (d, D) float16, cached atomically by the content of ``X``."""
+    import hashlib
+
+    import sklearn
+    from sklearn.decomposition import PCA
+
+    from ..cache import atomic_save_npz, load_npz, stable_hash
+    d = min(int(dim), X.shape[1], len(X))
+    path = None
+    if cache_dir is not None:
+        key = stable_hash({"x": hashlib.sha256(np.ascontiguousarray(X, np.float32).tobytes()).hexdigest(),
+                           "shape": list(X.shape), "dim": d, "seed": seed, "sklearn": sklearn.__version__, "v": 1})
+        path = Path(cache_dir) / "models" / "index" / f"pca-{key}.npz"
+        if path.is_file():
+            try:
+                z = load_npz(path)
+                if z["components"].shape == (d, X.shape[1]):
+                    return z["mean"], z["components"]
+            except (OSError, ValueError, KeyError):
+                log.warning("unreadable PCA cache entry %s: refitting", path)
+    pca = PCA(n_components=d, svd_solver="covariance_eigh", random_state=seed).fit(X)
+    mean, comps = pca.mean_.astype(np.float32), pca.components_.astype(np.float16)
+    if path is not None:
+        atomic_save_npz(path, mean=mean, components=comps)
+    return mean, comps
+
+
 def build_index(videos: list[Video], features: list[np.ndarray], index: str = DEFAULT_INDEX,
-                seed: int = 0) -> RetrievalIndex:
-    """The reference index of ``videos`` stored as ``index`` (an :class:`IndexSpec` name)."""
+                seed: int = 0, cache_dir: Path | None = None) -> RetrievalIndex:
+    """The reference index of ``videos`` stored as ``index`` (an :class:`IndexSpec` name);
+    a compact index is fitted on these references only (its PCA cached in ``cache_dir``)."""
     spec = IndexSpec(index)
     exact = RetrievalIndex.from_videos(videos, features)
-    return exact if spec.exact else CompactIndex.from_exact(exact, spec, seed)
+    return exact if spec.exact else CompactIndex.from_exact(exact, spec, seed, cache_dir)
 
 
 class RetrievalSearch:
@@ -241,7 +272,7 @@ class RetrievalLocalizer(RetrievalSearch):
 
     def fit(self, reference: list[Video]) -> "RetrievalLocalizer":
         feats = [self.store.video_features(v) for v in reference]
-        self.index = build_index(reference, feats, self.index_spec.name, self.seed)
+        self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
         return self
 
     def query_features(self, video: Video) -> np.ndarray:
