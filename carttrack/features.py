@@ -131,15 +131,25 @@ class EfficientNetLite0:
         return self.feature_maps(batch_rgb).mean(dim=(2, 3)).numpy()
 
     def extract(self, image_paths, names=None, progress=False) -> np.ndarray:
+        """L2-normalised descriptors (N, 1280); the next batch is decoded in a thread
+        while the current one runs through the network (OpenCV releases the GIL)."""
+        from concurrent.futures import ThreadPoolExecutor
+
         from tqdm.auto import tqdm
         names = list(names) if names is not None else [Path(p).name for p in image_paths]
         out = np.empty((len(image_paths), 1280), np.float32)
-        bs = self.batch_size
-        with tqdm(total=len(image_paths), desc=f"features {self.name} ({self.backend})", unit="img",
-                  disable=not progress, leave=False) as bar:
-            for s in range(0, len(image_paths), bs):
-                batch = np.stack([read_image_rgb(p, n, self.size_wh)
-                                  for p, n in zip(image_paths[s:s + bs], names[s:s + bs])])
+        bs, n = self.batch_size, len(image_paths)
+
+        def decode(s: int) -> np.ndarray:
+            return np.stack([read_image_rgb(p, nm, self.size_wh)
+                             for p, nm in zip(image_paths[s:s + bs], names[s:s + bs])])
+
+        with tqdm(total=n, desc=f"features {self.name} ({self.backend})", unit="img",
+                  disable=not progress, leave=False) as bar, ThreadPoolExecutor(1) as pool:
+            pending = pool.submit(decode, 0) if n else None
+            for s in range(0, n, bs):
+                batch = pending.result()
+                pending = pool.submit(decode, s + bs) if s + bs < n else None
                 out[s:s + bs] = self.pooled(batch)
                 bar.update(len(batch))
         out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
