@@ -7,6 +7,7 @@ Sections (``--sections``, any subset, in this order):
 * ``index``: every index variant (exact float32, float16, PCA + float16, faiss PQ),
   leave-one-video-out over the labelled videos (cnn, no tracker): per-frame position
   error pooled and per video, bytes, fit and search time.
+* ``index-tracker``: exact vs the default index with the tracker on top (same protocol).
 * ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
 * ``stages``: each stage's time per frame on the same frames of the query video, in one
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
@@ -53,11 +54,12 @@ from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  
 from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
 from carttrack.pose import position_error_m  # noqa: E402
 
-SECTIONS = ("index", "layout", "stages", "run", "first")
+SECTIONS = ("index", "index-tracker", "layout", "stages", "run", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca512-f16", "pca384-f16", "pca256-f16", "pca128-f16", "pq64", "pq128",
                   "pca256-pq64", "pca256-pq32")
-TITLES = {"index": "Compact reference index", "layout": "CNN thread and batch layout",
+TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
+          "layout": "CNN thread and batch layout",
           "stages": "Time per stage", "run": "End to end: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
@@ -121,6 +123,35 @@ def index_section(ds, cache: Path, variants, k: int) -> str:
     for name, *_ in rows:
         out.append(f"| {name} | " + " | ".join(f"{per_video[(name, v)].mean():.3f} / "
                                                 f"{np.median(per_video[(name, v)]):.3f}" for v in vids) + " |")
+    return "\n".join(out) + "\n"
+
+
+def index_tracker_section(ds, cache: Path, variants, tracker: str, k: int, seed: int) -> str:
+    """The same leave-one-video-out with ``tracker`` on top: every retrieval of a fold
+    (the query's and its calibration pairs') uses the index variant."""
+    import carttrack.localizers.retrieval as retrieval
+    from carttrack.experiment import evaluate_lovo
+    default = retrieval.DEFAULT_INDEX
+    res = {}
+    try:
+        for name in variants:
+            retrieval.DEFAULT_INDEX = name  # make_localizer reads it at call time: query and calibration alike
+            t0 = time.perf_counter()
+            res[name] = (evaluate_lovo(ds, ["cnn"], [tracker], k, cache, seed, progress=False),
+                         time.perf_counter() - t0)
+    finally:
+        retrieval.DEFAULT_INDEX = default
+    vids = list(ds.labelled_ids)
+    m = f"cnn+{tracker}"
+    out = [f"`cnn+{tracker}` leave-one-video-out over videos {','.join(map(str, vids))}, each variant used for "
+           "the query's retrieval and for the calibration pairs. Mean / median position error (m), mean "
+           "orientation error (deg).\n",
+           "| index | pooled | " + " | ".join(f"video {v}" for v in vids) + " | wall s |",
+           "|---|---|" + "---|" * len(vids) + "---|"]
+    for name, (ev, secs) in res.items():
+        a = ev.stats(m)
+        out.append(f"| {name} | {a['pe_mean']:.3f} / {a['pe_median']:.3f} / {a['oe_mean']:.2f} | " + " | ".join(
+            f"{ev.stats(m, v)['pe_mean']:.3f} / {ev.stats(m, v)['pe_median']:.3f}" for v in vids) + f" | {secs:.0f} |")
     return "\n".join(out) + "\n"
 
 
@@ -198,6 +229,23 @@ def _cnn_torch(ctx):
 @stage("CNN forward, ONNX Runtime")
 def _cnn_onnx(ctx):
     return _cnn(ctx, "onnx")
+
+
+@stage("query features end to end: decode + ONNX Runtime, pipelined (EfficientNetLite0.extract)")
+def _extract(ctx):
+    v, n = ctx["video"], ctx["n"]
+    ex = EfficientNetLite0(cache_dir=ctx["cache"])
+    ex.session()  # loaded, not timed
+    secs, _ = _timed(ex.extract, v.image_paths[:n], v.names[:n])
+    return secs, n, "the next batch decoded in a thread while the network runs"
+
+
+@stage("cached features of the references: hash the images + load the npz (run does it 5 times)")
+def _cache_load(ctx):
+    store = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
+    secs, _ = _timed(lambda: [store.video_features(r) for r in ctx["refs"]])
+    return secs, len(ctx["query"]), (f"{sum(len(r) for r in ctx['refs'])} reference frames once; per query "
+                                     "frame; `run` loads every reference video again in each calibration pair")
 
 
 def _retrieval(ctx, index_name):
@@ -371,6 +419,8 @@ def main(argv=None) -> int:
             ap.error(f"unknown section {s!r}; choose from {', '.join(SECTIONS)}")
         if s == "index":
             body = index_section(ds, cache, args.index_variants.split(","), args.k)
+        elif s == "index-tracker":
+            body = index_tracker_section(ds, cache, ["exact", DEFAULT_INDEX], args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 256)
         elif s == "stages":

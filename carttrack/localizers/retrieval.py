@@ -151,7 +151,8 @@ class CompactIndex(RetrievalIndex):
             nbits = 8 if len(X) >= 256 else max(1, int(np.log2(max(len(X), 2))))
             pq = faiss.ProductQuantizer(X.shape[1], spec.pq_m, nbits)
             pq.cp.seed = int(seed)
-            pq.cp.max_points_per_centroid = 10 ** 6  # no subsampling, no warning
+            pq.cp.max_points_per_centroid = 10 ** 6  # no subsampling
+            pq.cp.min_points_per_centroid = 1  # a store has few frames: train on what there is, quietly
             pq.verbose = False
             pq.train(X)
             codes = pq.compute_codes(X)
