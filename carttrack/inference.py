@@ -20,7 +20,6 @@ import contextlib
 import io
 import logging
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,15 +37,6 @@ _VERIFIED: dict[str, bytes] = {}  # model key -> verified ONNX bytes, for runs w
 
 class ModelExportError(CarttrackError):
     """The ONNX model could not be exported, loaded or verified against PyTorch."""
-
-
-@dataclass(frozen=True)
-class OrtLayout:
-    """How ONNX Runtime runs: intra-op threads (None = onnxruntime's default, every core)
-    and images per call."""
-
-    threads: int | None = 2
-    batch_size: int = 8
 
 
 def model_key(extractor_params: dict) -> str:
@@ -113,12 +103,15 @@ def export_onnx(extractor) -> bytes:
                                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
 
 
-def make_session(model: bytes | str | Path, threads: int | None):
+def make_session(model: bytes | str | Path, threads: int | None, spinning: bool = False):
+    """A CPU session; its worker threads block instead of spinning between ops, which
+    on a shared machine is about twice as fast (measured in ``results_speed.md``)."""
     import onnxruntime as ort
     so = ort.SessionOptions()
     if threads:
         so.intra_op_num_threads = int(threads)
         so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     so.log_severity_level = 3
     src = str(model) if isinstance(model, (str, Path)) else model
     return ort.InferenceSession(src, so, providers=["CPUExecutionProvider"])

@@ -4,7 +4,8 @@ reference index measured side by side with the exact one.
 
 Sections (``--sections``, any subset, in this order):
 
-* ``index``: every index variant (exact float32, float16, PCA + float16, faiss PQ),
+* ``index``: every index variant (exact float32, float16, PCA + float16, faiss PQ and
+  scalar quantization),
   leave-one-video-out over the labelled videos (cnn, no tracker): per-frame position
   error pooled and per video, bytes, fit and search time.
 * ``index-tracker``: exact vs the default index with the tracker on top (same protocol).
@@ -56,8 +57,8 @@ from carttrack.pose import position_error_m  # noqa: E402
 
 SECTIONS = ("index", "index-tracker", "layout", "stages", "run", "first")
 ARTIFACTS = HERE / "speed_artifacts"
-INDEX_VARIANTS = ("exact", "f16", "pca512-f16", "pca384-f16", "pca256-f16", "pca128-f16", "pq64", "pq128",
-                  "pca256-pq64", "pca256-pq32")
+INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
+                  "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
           "layout": "CNN thread and batch layout",
           "stages": "Time per stage", "run": "End to end: a new video against cached references",
@@ -172,12 +173,19 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int) -> str:
     out = [f"ONNX Runtime (CPU provider) images/s by intra-op threads and batch size, {n_images} images "
            f"each, real frames of video {video_id}; PyTorch eager in the same run.\n",
            "| backend | threads | batch 1 | batch 4 | batch 8 | batch 16 | batch 32 |", "|---|---|---|---|---|---|---|"]
-    for backend, threads in (("onnx", 1), ("onnx", 2), ("torch", 2)):
+    from carttrack.inference import make_session, model_key
+    base = EfficientNetLite0(cache_dir=cache)
+    base.session()  # exported into the cache if needed
+    model = cache / "models" / "onnx" / f"{base.name}-{model_key(base.params)}.onnx"
+    for backend, threads, spin in (("onnx", 1, False), ("onnx", 2, False), ("onnx", 2, True), ("torch", 2, False)):
         cells = []
         for bs in (1, 4, 8, 16, 32):
             ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache)
+            if spin:
+                ex._session = make_session(model, threads, spinning=True)
             cells.append(f"{images_per_s(ex, batch, n_images):.0f}")
-        out.append(f"| {backend} | {threads} | " + " | ".join(cells) + " |")
+        what = {"torch": "", "onnx": ", spinning threads" if spin else ", blocking threads (default)"}[backend]
+        out.append(f"| {backend}{what} | {threads} | " + " | ".join(cells) + " |")
     out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
     return "\n".join(out) + "\n"
 
@@ -273,9 +281,11 @@ def _ret_default(ctx):
 @stage("calibration pairs (each reference video against the others), per query frame")
 def _calibration(ctx):
     from carttrack.pipeline import calibration_pairs
+    first, _ = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])  # may fit and cache PCAs
     secs, pairs = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])
     ctx["pairs"] = pairs
-    return secs, len(ctx["query"]), f"{len(pairs)} pairs, {sum(len(m) for m, _ in pairs)} frames localized"
+    return secs, len(ctx["query"]), (f"{len(pairs)} pairs, {sum(len(m) for m, _ in pairs)} frames localized; "
+                                     f"the index PCAs cached (first call, fitting any missing: {first:.1f} s)")
 
 
 @stage("tracker (incl. its calibration fit)")
@@ -410,6 +420,8 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--frames", type=int, default=512, help="frames for the decode and CNN stages")
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
+    ap.add_argument("--tracker-variants", default=f"exact,{DEFAULT_INDEX},pca512-f16",
+                    help="index variants of index-tracker")
     ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
     args = ap.parse_args(argv)
     cache = args.cache or default_cache_dir()
@@ -420,7 +432,7 @@ def main(argv=None) -> int:
         if s == "index":
             body = index_section(ds, cache, args.index_variants.split(","), args.k)
         elif s == "index-tracker":
-            body = index_tracker_section(ds, cache, ["exact", DEFAULT_INDEX], args.tracker, args.k, 0)
+            body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 256)
         elif s == "stages":

@@ -22,13 +22,14 @@ def _exact(n=300, d=64, rank=None, seed=0):
 
 
 @pytest.mark.parametrize("name,pca,pq", [("exact", None, None), ("f16", None, None), ("pca256-f16", 256, None),
-                                         ("pq64", None, 64), ("pca128-pq16", 128, 16)])
+                                         ("pq64", None, 64), ("pca128-pq16", 128, 16), ("sq6", None, None)])
 def test_spec_names(name, pca, pq):
     s = IndexSpec(name)
     assert (s.pca_dim, s.pq_m, s.exact) == (pca, pq, name == "exact")
+    assert s.sq_bits == (6 if name == "sq6" else None)
 
 
-@pytest.mark.parametrize("bad", ["", "pca", "pca0-f16", "pca256", "f32", "pq", "pca256-f16-x"])
+@pytest.mark.parametrize("bad", ["", "pca", "pca0-f16", "pca256", "f32", "pq", "pca256-f16-x", "sq5", "sq"])
 def test_bad_spec_rejected(bad):
     with pytest.raises(ValueError, match="index"):
         IndexSpec(bad)
@@ -88,9 +89,23 @@ def test_product_quantization_through_faiss():
         CompactIndex.from_exact(ex, IndexSpec("pq7"))
 
 
+@pytest.mark.parametrize("bits,tol", [(8, 0.01), (6, 0.03), (4, 0.12)])
+def test_scalar_quantization_through_faiss(bits, tol):
+    pytest.importorskip("faiss")
+    ex = _exact(n=300, d=64)
+    ci = CompactIndex.from_exact(ex, IndexSpec(f"sq{bits}"))
+    assert ci.features.dtype == np.uint8 and ci.features.shape == (300, 64 * bits // 8)
+    # per reference: codes + pose; fixed: faiss's per-dimension ranges (2 x 64 float32)
+    assert ci.nbytes == 300 * (64 * bits // 8 + 24) + 2 * 64 * 4
+    q = _exact(n=20, d=64, seed=2).features
+    np.testing.assert_allclose(ci.similarity(q), ex.similarity(q), atol=tol)
+    i, _ = ci.top_k(ex.features[:40], 1)
+    assert np.all(i[:, 0] == np.arange(40))
+
+
 def test_temporal_constraint_on_compact_index():
     ex = _exact(n=100, d=32)
-    ci = CompactIndex.from_exact(ex, IndexSpec("pca32-f16"))
+    ci = CompactIndex.from_exact(ex, IndexSpec("sq6"))
     q = ex.features[[10, 12, 11]]
     a = temporal_constraint(ex, q, ["a", "b", "c"], np.arange(3.0), 4.0, 2)
     b = temporal_constraint(ci, q, ["a", "b", "c"], np.arange(3.0), 4.0, 2)

@@ -5,9 +5,10 @@ paper's sequential baseline, :func:`temporal_constraint`, searches only the
 references within ``radius_m`` (4 m) of the previous estimate.
 
 The reference descriptors are held exactly (:class:`RetrievalIndex`, float32) or
-compactly (:class:`CompactIndex`, see :class:`IndexSpec`): PCA fitted on the
-reference set only, then float16 or product-quantized (faiss) codes; similarities are
-those of the reconstructed references, so scores stay cosines on the same scale.
+compactly (:class:`CompactIndex`, see :class:`IndexSpec`; default ``sq6``: faiss
+6-bit scalar quantization, trained on the reference set only), optionally after a
+PCA fitted on the reference set only; similarities are those of the reconstructed
+references, so scores stay cosines on the same scale.
 """
 from __future__ import annotations
 
@@ -75,23 +76,24 @@ class RetrievalIndex:
                             sim.astype(float), np.ones(idx.shape, bool), None, idx, source)
 
 
-DEFAULT_INDEX = "pca512-f16"  # measured in evaluation/results_speed.md
-_SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)))$")
+DEFAULT_INDEX = "sq6"  # 6-bit scalar quantization (faiss): measured in evaluation/results_speed.md
+_SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)|sq(?P<sq>[468])))$")
 
 
 @dataclass(frozen=True)
 class IndexSpec:
     """How the reference descriptors are stored, by name: ``exact`` (float32),
     ``f16`` (float16), ``pcaD-f16`` (PCA to D dimensions, float16), ``pqM``
-    (product quantization, M bytes per frame, faiss) or ``pcaD-pqM``."""
+    (product quantization, M bytes per frame, faiss), ``sqB`` (faiss scalar
+    quantization, B = 4, 6 or 8 bits per dimension) or ``pcaD-`` before ``pqM`` / ``sqB``."""
 
     name: str
 
     def __post_init__(self):
         m = _SPEC.match(self.name)
         if not m:
-            raise ValueError(f"unknown index {self.name!r}: use exact, f16, pcaD-f16, pqM or pcaD-pqM "
-                             "(e.g. pca256-f16, pq64)")
+            raise ValueError(f"unknown index {self.name!r}: use exact, f16, pcaD-f16, pqM, sqB or pcaD-pqM / "
+                             "pcaD-sqB (e.g. pca512-f16, pq64, sq8)")
         if self.pca_dim == 0 or self.pq_m == 0:
             raise ValueError(f"index {self.name!r}: dimensions must be positive")
 
@@ -106,8 +108,17 @@ class IndexSpec:
         return int(m) if m else None
 
     @property
+    def sq_bits(self) -> int | None:
+        b = _SPEC.match(self.name).group("sq")
+        return int(b) if b else None
+
+    @property
     def exact(self) -> bool:
         return self.name == "exact"
+
+
+def faiss_vector(v) -> np.ndarray:
+    return _import_faiss().vector_to_array(v)
 
 
 def _import_faiss():
@@ -130,7 +141,7 @@ class CompactIndex(RetrievalIndex):
     spec: IndexSpec | None = None
     mean: np.ndarray | None = None        # (D,) float32, with PCA
     components: np.ndarray | None = None  # (d, D) float16, with PCA
-    pq: object | None = None              # faiss.ProductQuantizer, with PQ
+    pq: object | None = None              # faiss.ProductQuantizer or ScalarQuantizer
     block: int = 2048
 
     @classmethod
@@ -156,6 +167,13 @@ class CompactIndex(RetrievalIndex):
             pq.verbose = False
             pq.train(X)
             codes = pq.compute_codes(X)
+        elif spec.sq_bits is not None:
+            faiss = _import_faiss()
+            qtype = {4: faiss.ScalarQuantizer.QT_4bit, 6: faiss.ScalarQuantizer.QT_6bit,
+                     8: faiss.ScalarQuantizer.QT_8bit}[spec.sq_bits]
+            pq = faiss.ScalarQuantizer(X.shape[1], qtype)
+            pq.train(X)
+            codes = pq.compute_codes(X)
         else:
             codes = X.astype(np.float16)
         out = cls(codes, index.pos_m, index.heading_rad, index.names, index.video,
@@ -167,8 +185,9 @@ class CompactIndex(RetrievalIndex):
     @property
     def nbytes(self) -> int:
         extra = sum(a.nbytes for a in (self.mean, self.components) if a is not None)
-        if self.pq is not None:
-            extra += int(self.pq.M * self.pq.ksub * self.pq.dsub * 4)  # the codebooks, float32
+        if self.pq is not None:  # the codebooks (PQ) or per-dimension ranges (SQ), float32
+            extra += int(self.pq.M * self.pq.ksub * self.pq.dsub * 4) if hasattr(self.pq, "ksub") else \
+                int(np.asarray(faiss_vector(self.pq.trained)).nbytes)
         return super().nbytes + int(extra)
 
     def _decode(self, codes: np.ndarray) -> np.ndarray:
