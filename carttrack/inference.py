@@ -44,8 +44,11 @@ def model_key(extractor_params: dict) -> str:
     normalisation), the opset and the exporter / runtime versions."""
     # torch's version without importing torch (a cached model needs no torch at all)
     from importlib.metadata import version
-
-    import onnxruntime
+    try:
+        import onnxruntime
+    except ImportError:
+        raise ModelExportError("onnxruntime is not installed (pip install onnxruntime), "
+                               "or use the torch backend") from None
     return stable_hash({"extractor": extractor_params, "opset": OPSET, "torch": version("torch"),
                         "onnxruntime": onnxruntime.__version__, "graph": "uint8-nhwc-avgpool", "v": 1})
 
@@ -104,8 +107,8 @@ def export_onnx(extractor) -> bytes:
 
 
 def make_session(model: bytes | str | Path, threads: int | None, spinning: bool = False):
-    """A CPU session; its worker threads block instead of spinning between ops, which
-    on a shared machine is about twice as fast (measured in ``results_speed.md``)."""
+    """A CPU session; by default its worker threads block instead of spinning between
+    ops, so they leave idle cores to other work (see ``results_speed.md``)."""
     import onnxruntime as ort
     so = ort.SessionOptions()
     if threads:

@@ -264,7 +264,7 @@ def _retrieval(ctx, index_name):
     q = ctx["query_features"]
     secs, _ = _timed(index.top_k, q, ctx["k"])
     return secs, len(q), (f"{len(index)} references, {index.nbytes / 2 ** 20:.1f} MiB, fit {fit_s:.2f} s "
-                          "(once per reference set; the PCA is cached)")
+                          "(once per reference set; a PCA is cached)")
 
 
 @stage("retrieval top-10, exact float32")
@@ -285,7 +285,7 @@ def _calibration(ctx):
     secs, pairs = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])
     ctx["pairs"] = pairs
     return secs, len(ctx["query"]), (f"{len(pairs)} pairs, {sum(len(m) for m, _ in pairs)} frames localized; "
-                                     f"the index PCAs cached (first call, fitting any missing: {first:.1f} s)")
+                                     f"second call (the first, {first:.1f} s, also fitted and cached any missing PCA)")
 
 
 @stage("tracker (incl. its calibration fit)")
@@ -406,6 +406,9 @@ def assemble() -> str:
             md.append(p.read_text())
         else:
             md.append(f"## {TITLES[s]}\n\n(not run yet)\n")
+    notes = ARTIFACTS / "notes.md"  # the hand-written reading of the numbers above (dated)
+    if notes.is_file():
+        md.append(notes.read_text())
     return "\n".join(md)
 
 
