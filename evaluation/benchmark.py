@@ -51,7 +51,7 @@ def machine() -> str:
 def timing(ds, cache, n_images: int, k: int) -> str:
     import torch
     v = ds.video(ds.labelled_ids[0])
-    ex = EfficientNetLite0()
+    ex = EfficientNetLite0(cache_dir=cache)
     ex.extract(v.image_paths[:8], v.names[:8])  # load the model, warm up
     t0 = time.perf_counter()
     ex.extract(v.image_paths[:n_images], v.names[:n_images])
@@ -65,11 +65,12 @@ def timing(ds, cache, n_images: int, k: int) -> str:
     t0 = time.perf_counter()
     loc.localize_tc(q)
     t_tc = (time.perf_counter() - t0) / len(feats)
-    return (f"| feature extraction (EfficientNet-Lite0, batch 32, {n_images} images, torch threads "
-            f"{torch.get_num_threads()}) | {1000 * t_feat:.1f} ms/frame |\n"
+    threads = ex.threads if ex.backend == "onnx" else torch.get_num_threads()
+    return (f"| feature extraction (EfficientNet-Lite0 on {ex.backend}, batch {ex.batch_size}, {n_images} images, "
+            f"{threads} threads) | {1000 * t_feat:.1f} ms/frame |\n"
             f"| top-{k} retrieval, {len(loc.index)} references, video {q.video_id} | {1000 * t_ret:.3f} ms/frame |\n"
             f"| 4 m temporal-constraint retrieval | {1000 * t_tc:.3f} ms/frame |\n"
-            f"| reference index memory ({len(loc.index)} x {loc.index.features.shape[1]} float32 + poses) | "
+            f"| reference index memory ({len(loc.index)} references, index {loc.index_spec.name}, + poses) | "
             f"{loc.index.nbytes / 2 ** 20:.1f} MiB |\n")
 
 

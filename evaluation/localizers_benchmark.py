@@ -167,7 +167,8 @@ def feature_ms_per_frame(name: str, video: Video, n: int = 32, repeats: int = 3)
         ex, what = DenseSift(), "dense SIFT (OpenCV)"
     else:
         from carttrack.features import EfficientNetLite0
-        ex, what = EfficientNetLite0(), "EfficientNet-Lite0 forward (batch 32)"
+        ex = EfficientNetLite0()
+        what = f"EfficientNet-Lite0 forward ({ex.backend}, batch {ex.batch_size})"
     paths = video.image_paths[:n]
     ex.extract(paths[:4])  # warm-up (loads the model)
     runs = []
