@@ -167,25 +167,33 @@ def images_per_s(ex: EfficientNetLite0, batch: np.ndarray, n_images: int) -> flo
     return n / (time.perf_counter() - t0)
 
 
-def layout_section(ds, cache: Path, video_id: int, n_images: int) -> str:
+def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 3) -> str:
     v = ds.video(video_id)
     batch = np.stack([read_image_rgb(p, n) for p, n in zip(v.image_paths[:32], v.names[:32])])
-    out = [f"ONNX Runtime (CPU provider) images/s by intra-op threads and batch size, {n_images} images "
-           f"each, real frames of video {video_id}; PyTorch eager in the same run.\n",
-           "| backend | threads | batch 1 | batch 4 | batch 8 | batch 16 | batch 32 |", "|---|---|---|---|---|---|---|"]
     from carttrack.inference import make_session, model_key
     base = EfficientNetLite0(cache_dir=cache)
     base.session()  # exported into the cache if needed
     model = cache / "models" / "onnx" / f"{base.name}-{model_key(base.params)}.onnx"
-    for backend, threads, spin in (("onnx", 1, False), ("onnx", 2, False), ("onnx", 2, True), ("torch", 2, False)):
-        cells = []
-        for bs in (1, 4, 8, 16, 32):
+    configs = (("onnx", 1, False), ("onnx", 2, False), ("onnx", 2, True), ("torch", 2, False))
+    sizes = (1, 4, 8, 16, 32)
+    extractors = {}
+    for backend, threads, spin in configs:
+        for bs in sizes:
             ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache)
             if spin:
                 ex._session = make_session(model, threads, spinning=True)
-            cells.append(f"{images_per_s(ex, batch, n_images):.0f}")
-        what = {"torch": "", "onnx": ", spinning threads" if spin else ", blocking threads (default)"}[backend]
-        out.append(f"| {backend}{what} | {threads} | " + " | ".join(cells) + " |")
+            extractors[(backend, threads, spin, bs)] = ex
+    rates = {c: [] for c in extractors}
+    for _ in range(rounds):  # interleaved rounds: the other jobs' load drifts over all configs alike
+        for c, ex in extractors.items():
+            rates[c].append(images_per_s(ex, batch, n_images // 4 if c[0] == "torch" else n_images))
+    out = [f"Images/s by backend, intra-op threads and batch size on real frames of video {video_id}: the "
+           f"median of {rounds} interleaved rounds of {n_images} images ({n_images // 4} for PyTorch).\n",
+           "| backend | threads | " + " | ".join(f"batch {b}" for b in sizes) + " |", "|---|---|" + "---|" * len(sizes)]
+    for backend, threads, spin in configs:
+        what = {"torch": " eager", "onnx": ", spinning threads" if spin else ", blocking threads (default)"}[backend]
+        out.append(f"| {backend}{what} | {threads} | " + " | ".join(
+            f"{np.median(rates[(backend, threads, spin, b)]):.0f}" for b in sizes) + " |")
     out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
     return "\n".join(out) + "\n"
 
@@ -437,7 +445,7 @@ def main(argv=None) -> int:
         elif s == "index-tracker":
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
-            body = layout_section(ds, cache, args.video, 256)
+            body = layout_section(ds, cache, args.video, 128)
         elif s == "stages":
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:
