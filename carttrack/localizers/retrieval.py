@@ -3,11 +3,19 @@
 Similarity is the cosine similarity of L2-normalised global descriptors. The
 paper's sequential baseline, :func:`temporal_constraint`, searches only the
 references within ``radius_m`` (4 m) of the previous estimate.
+
+The reference descriptors are held exactly (:class:`RetrievalIndex`, float32) or
+compactly (:class:`CompactIndex`, see :class:`IndexSpec`; default ``sq6``: faiss
+6-bit scalar quantization, trained on the reference set only), optionally after a
+PCA fitted on the reference set only; similarities are those of the reconstructed
+references, so scores stay cosines on the same scale.
 """
 from __future__ import annotations
 
 import logging
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -68,6 +76,174 @@ class RetrievalIndex:
                             sim.astype(float), np.ones(idx.shape, bool), None, idx, source)
 
 
+DEFAULT_INDEX = "sq6"  # 6-bit scalar quantization (faiss): measured in evaluation/results_speed.md
+_SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)|sq(?P<sq>[468])))$")
+
+
+@dataclass(frozen=True)
+class IndexSpec:
+    """How the reference descriptors are stored, by name: ``exact`` (float32),
+    ``f16`` (float16), ``pcaD-f16`` (PCA to D dimensions, float16), ``pqM``
+    (product quantization, M bytes per frame, faiss), ``sqB`` (faiss scalar
+    quantization, B = 4, 6 or 8 bits per dimension) or ``pcaD-`` before ``pqM`` / ``sqB``."""
+
+    name: str
+
+    def __post_init__(self):
+        m = _SPEC.match(self.name)
+        if not m:
+            raise ValueError(f"unknown index {self.name!r}: use exact, f16, pcaD-f16, pqM, sqB or pcaD-pqM / "
+                             "pcaD-sqB (e.g. pca512-f16, pq64, sq8)")
+        if self.pca_dim == 0 or self.pq_m == 0:
+            raise ValueError(f"index {self.name!r}: dimensions must be positive")
+
+    @property
+    def pca_dim(self) -> int | None:
+        d = _SPEC.match(self.name).group("dim")
+        return int(d) if d else None
+
+    @property
+    def pq_m(self) -> int | None:
+        m = _SPEC.match(self.name).group("m")
+        return int(m) if m else None
+
+    @property
+    def sq_bits(self) -> int | None:
+        b = _SPEC.match(self.name).group("sq")
+        return int(b) if b else None
+
+    @property
+    def exact(self) -> bool:
+        return self.name == "exact"
+
+
+def faiss_vector(v) -> np.ndarray:
+    return _import_faiss().vector_to_array(v)
+
+
+def _import_faiss():
+    try:
+        import faiss
+    except ImportError:
+        from ..errors import ConfigError
+        raise ConfigError("a product-quantized index (pqM) needs faiss: pip install faiss-cpu") from None
+    return faiss
+
+
+@dataclass
+class CompactIndex(RetrievalIndex):
+    """Reference descriptors as compact codes (``features``: float16 (M, d) or PQ
+    uint8 (M, m)), optionally after a PCA fitted on the references. A reference is
+    reconstructed as ``mean + components.T @ decode(code)``; the similarity to a
+    query q is ``q . mean + (components q) . decode(code)``, computed over blocks of
+    references (bounded memory)."""
+
+    spec: IndexSpec | None = None
+    mean: np.ndarray | None = None        # (D,) float32, with PCA
+    components: np.ndarray | None = None  # (d, D) float16, with PCA
+    pq: object | None = None              # faiss.ProductQuantizer or ScalarQuantizer
+    block: int = 2048
+
+    @classmethod
+    def from_exact(cls, index: RetrievalIndex, spec: IndexSpec, seed: int = 0,
+                   cache_dir: Path | None = None) -> "CompactIndex":
+        """Fit ``spec`` on the references of ``index`` (and nothing else). The PCA is
+        cached in ``cache_dir/models/index``, keyed by the reference descriptors' bytes."""
+        X = index.features
+        mean = comps = pq = None
+        if spec.pca_dim is not None:
+            mean, comps = fit_pca(X, spec.pca_dim, seed, cache_dir)
+            X = (X - mean) @ comps.astype(np.float32).T
+        X = np.ascontiguousarray(X, np.float32)
+        if spec.pq_m is not None:
+            faiss = _import_faiss()
+            if X.shape[1] % spec.pq_m:
+                raise ValueError(f"index {spec.name}: {X.shape[1]} dimensions do not split into {spec.pq_m} parts")
+            nbits = 8 if len(X) >= 256 else max(1, int(np.log2(max(len(X), 2))))
+            pq = faiss.ProductQuantizer(X.shape[1], spec.pq_m, nbits)
+            pq.cp.seed = int(seed)
+            pq.cp.max_points_per_centroid = 10 ** 6  # no subsampling
+            pq.cp.min_points_per_centroid = 1  # a store has few frames: train on what there is, quietly
+            pq.verbose = False
+            pq.train(X)
+            codes = pq.compute_codes(X)
+        elif spec.sq_bits is not None:
+            faiss = _import_faiss()
+            qtype = {4: faiss.ScalarQuantizer.QT_4bit, 6: faiss.ScalarQuantizer.QT_6bit,
+                     8: faiss.ScalarQuantizer.QT_8bit}[spec.sq_bits]
+            pq = faiss.ScalarQuantizer(X.shape[1], qtype)
+            pq.train(X)
+            codes = pq.compute_codes(X)
+        else:
+            codes = X.astype(np.float16)
+        out = cls(codes, index.pos_m, index.heading_rad, index.names, index.video,
+                  spec=spec, mean=mean, components=comps, pq=pq)
+        log.info("index %s: %d references, %.2f MiB (exact: %.2f MiB)", spec.name, len(out),
+                 out.nbytes / 2 ** 20, index.nbytes / 2 ** 20)
+        return out
+
+    @property
+    def nbytes(self) -> int:
+        extra = sum(a.nbytes for a in (self.mean, self.components) if a is not None)
+        if self.pq is not None:  # the codebooks (PQ) or per-dimension ranges (SQ), float32
+            extra += int(self.pq.M * self.pq.ksub * self.pq.dsub * 4) if hasattr(self.pq, "ksub") else \
+                int(np.asarray(faiss_vector(self.pq.trained)).nbytes)
+        return super().nbytes + int(extra)
+
+    def _decode(self, codes: np.ndarray) -> np.ndarray:
+        if self.pq is not None:
+            return self.pq.decode(np.ascontiguousarray(codes))
+        return codes.astype(np.float32)
+
+    def similarity(self, query: np.ndarray) -> np.ndarray:
+        q = np.asarray(query, np.float32)
+        qp = q if self.components is None else q @ self.components.astype(np.float32).T
+        out = np.empty((len(q), len(self)), np.float32)
+        for s in range(0, len(self), self.block):
+            out[:, s:s + self.block] = qp @ self._decode(self.features[s:s + self.block]).T
+        if self.mean is not None:
+            out += (q @ self.mean)[:, None]
+        return out
+
+
+def fit_pca(X: np.ndarray, dim: int, seed: int = 0, cache_dir: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """PCA of the rows of ``X`` (scikit-learn): mean (D,) float32 and components
+    (d, D) float16, cached atomically by the content of ``X``."""
+    import hashlib
+
+    import sklearn
+    from sklearn.decomposition import PCA
+
+    from ..cache import atomic_save_npz, load_npz, stable_hash
+    d = min(int(dim), X.shape[1], len(X))
+    path = None
+    if cache_dir is not None:
+        key = stable_hash({"x": hashlib.sha256(np.ascontiguousarray(X, np.float32).tobytes()).hexdigest(),
+                           "shape": list(X.shape), "dim": d, "seed": seed, "sklearn": sklearn.__version__, "v": 1})
+        path = Path(cache_dir) / "models" / "index" / f"pca-{key}.npz"
+        if path.is_file():
+            try:
+                z = load_npz(path)
+                if z["components"].shape == (d, X.shape[1]):
+                    return z["mean"], z["components"]
+            except (OSError, ValueError, KeyError):
+                log.warning("unreadable PCA cache entry %s: refitting", path)
+    pca = PCA(n_components=d, svd_solver="covariance_eigh", random_state=seed).fit(X)
+    mean, comps = pca.mean_.astype(np.float32), pca.components_.astype(np.float16)
+    if path is not None:
+        atomic_save_npz(path, mean=mean, components=comps)
+    return mean, comps
+
+
+def build_index(videos: list[Video], features: list[np.ndarray], index: str = DEFAULT_INDEX,
+                seed: int = 0, cache_dir: Path | None = None) -> RetrievalIndex:
+    """The reference index of ``videos`` stored as ``index`` (an :class:`IndexSpec` name);
+    a compact index is fitted on these references only (its PCA cached in ``cache_dir``)."""
+    spec = IndexSpec(index)
+    exact = RetrievalIndex.from_videos(videos, features)
+    return exact if spec.exact else CompactIndex.from_exact(exact, spec, seed, cache_dir)
+
+
 class RetrievalSearch:
     """The search every retrieval localizer shares: subclasses set ``index``, ``k`` and
     ``source`` in ``fit`` and implement ``query_features(video)``."""
@@ -97,22 +273,26 @@ class RetrievalSearch:
 class RetrievalLocalizer(RetrievalSearch):
     """Nearest-neighbour retrieval on global features (the paper's 1-NN)."""
 
-    def __init__(self, store: FeatureStore, k: int = 10, name: str = "cnn"):
+    def __init__(self, store: FeatureStore, k: int = 10, name: str = "cnn", index: str = DEFAULT_INDEX,
+                 seed: int = 0):
         if k < 1:
             raise ValueError("k must be at least 1")
         self.store = store
         self.k = int(k)
         self.name = name
+        self.index_spec = IndexSpec(index)
+        self.seed = int(seed)
         self.index: RetrievalIndex | None = None
 
     @property
     def source(self) -> str:
         from ..cache import stable_hash
-        return f"retrieval:{self.store.extractor.name}-{stable_hash(self.store.extractor.params)}"
+        src = f"retrieval:{self.store.extractor.name}-{stable_hash(self.store.extractor.params)}"
+        return src if self.index_spec.exact else f"{src}/{self.index_spec.name}"
 
     def fit(self, reference: list[Video]) -> "RetrievalLocalizer":
         feats = [self.store.video_features(v) for v in reference]
-        self.index = RetrievalIndex.from_videos(reference, feats)
+        self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
         return self
 
     def query_features(self, video: Video) -> np.ndarray:
