@@ -159,12 +159,12 @@ def targets(ev, loc: str) -> str:
     sm, nn = ev.stats(f"{v}+smoother"), ev.stats(v)
     worst = max(ev.stats(f"{v}+smoother", vid)["pe_max"] for vid in ev.videos)
     checks = [
-        ("cnn + smoother mean position error <= 0.30 m", sm["pe_mean"], 0.30, "m"),
-        ("cnn + smoother median position error <= 0.22 m", sm["pe_median"], 0.22, "m"),
-        ("cnn + smoother mean orientation error <= 4.0 deg", sm["oe_mean"], 4.0, "deg"),
-        ("cnn + smoother: no video with a frame off by > 3 m (worst max)", worst, 3.0, "m"),
-        ("cnn, no tracker: mean orientation error <= 6 deg", nn["oe_mean"], 6.0, "deg"),
-        ("cnn, no tracker: frames off by > 2 m <= 3 %", 100 * nn["frac_pe_over_2m"], 3.0, "%"),
+        (f"{loc} + smoother mean position error <= 0.30 m", sm["pe_mean"], 0.30, "m"),
+        (f"{loc} + smoother median position error <= 0.22 m", sm["pe_median"], 0.22, "m"),
+        (f"{loc} + smoother mean orientation error <= 4.0 deg", sm["oe_mean"], 4.0, "deg"),
+        (f"{loc} + smoother: no video with a frame off by > 3 m (worst max)", worst, 3.0, "m"),
+        (f"{loc}, no tracker: mean orientation error <= 6 deg", nn["oe_mean"], 6.0, "deg"),
+        (f"{loc}, no tracker: frames off by > 2 m <= 3 %", 100 * nn["frac_pe_over_2m"], 3.0, "%"),
     ]
     rows = ["| target | verified | unverified (same run) | met? |", "|---|---|---|---|"]
     unv = {0: ev.stats(f"{loc}+smoother")["pe_mean"], 1: ev.stats(f"{loc}+smoother")["pe_median"],
