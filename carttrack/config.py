@@ -47,6 +47,7 @@ class MotionConfig:
     coherence_s: float = 2.0             # the speed is extrapolated over at most this long a dt
     gap_sigma_mps: float = 0.4           # isotropic position std per second of a gap beyond coherence_s
     gap_heading_sigma_rad_per_s: float = 0.1   # heading std per second of a gap beyond coherence_s
+    max_gap_s: float = 600.0             # a gap counts as at most this long: beyond it the cart may be anywhere (the noise stops growing)
     smoother_speed_sigma_mps: float = 0.45     # smoother (no speed state): std of the forward step per second
 
 
@@ -321,7 +322,7 @@ def _validate(cfg, path) -> None:
             bad("measurement.min_inlier_prob", "must lie in [0, 1)")
     mo = cfg.motion
     for k in ("speed_max_mps", "speed_sigma_mps_per_sqrt_s", "heading_sigma_rad_per_sqrt_s", "jitter_sigma_m",
-              "lateral_sigma_mps", "coherence_s", "gap_sigma_mps", "smoother_speed_sigma_mps"):
+              "lateral_sigma_mps", "coherence_s", "gap_sigma_mps", "smoother_speed_sigma_mps", "max_gap_s"):
         if getattr(mo, k) <= 0:
             bad(f"motion.{k}", "must be positive")
     for k in ("reverse_max_mps", "spin_rate_per_s", "spin_sigma_rad", "gap_heading_sigma_rad_per_s"):

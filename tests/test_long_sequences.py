@@ -240,3 +240,31 @@ def test_objective_is_the_same_for_every_start(ctx, seq):
                 - terms.path_loglik(r.est[:, :2], r.est[:, 2]).sum())
         assert abs(r.objective - want) < 1e-6 * max(1.0, abs(want))
         assert abs(tr.objective(terms, r.est, meas.t_s) - want) < 1e-6 * max(1.0, abs(want))
+
+
+@pytest.mark.parametrize("gap_s", [1e9, 9e9])
+@pytest.mark.parametrize("tracker", ["smoother", "fixedlag", "pf", "ukf"])
+def test_a_gap_of_years_is_survived_and_the_track_resumes(tracker, gap_s):
+    """A gap far beyond motion.max_gap_s (fixedlag used to fail with gtsam's
+    IndeterminateSystemException at 1e9 s; the PF drifted off by tens of km at 1e10 s):
+    the noise of a gap stops growing at max_gap_s, every tracker resumes on the second
+    stretch within metres, and nothing is NaN."""
+    from carttrack.measurement import Measurements
+    n = 30
+    t = np.r_[np.arange(n) / 3.0, gap_s + np.arange(n) / 3.0]
+    xy = np.c_[np.r_[0.3 * np.arange(n), 0.3 * np.arange(n)], np.r_[np.zeros(n), np.ones(n)]]
+    meas = Measurements(tuple(f"f{i}" for i in range(2 * n)), t, xy[:, None, :], np.zeros((2 * n, 1)),
+                        np.ones((2 * n, 1)), np.ones((2 * n, 1), bool), source="test")
+    traj = make_tracker(tracker, None).track(meas)
+    err = np.hypot(*(traj.pos_m - xy).T)
+    assert np.isfinite(traj.pos_m).all() and np.isfinite(traj.heading_rad).all()
+    assert err[n + 5:].max() < 2.0, err
+
+
+def test_split_dt_caps_the_gap():
+    from carttrack.config import MotionConfig
+    from carttrack.trackers.motion import between_sigmas, split_dt
+    cfg = MotionConfig()
+    assert split_dt(1e12, cfg) == (cfg.coherence_s, cfg.max_gap_s)
+    assert np.allclose(between_sigmas(1e12, cfg), between_sigmas(cfg.coherence_s + cfg.max_gap_s, cfg))
+    assert split_dt(30.0, cfg) == (cfg.coherence_s, 30.0 - cfg.coherence_s)  # a real gap is untouched

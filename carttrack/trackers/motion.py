@@ -15,7 +15,10 @@ are 1/3 s apart with gaps up to about a minute):
 * beyond ``coherence_s`` (a gap: usually a stop, sometimes a walk elsewhere) the
   speed is not extrapolated; the position diffuses isotropically with std
   ``gap_sigma * (dt - coherence_s)`` and the heading with ``gap_heading_sigma * (dt -
-  coherence_s)``: process noise grows with the real time elapsed.
+  coherence_s)``: process noise grows with the real time elapsed, up to a gap of
+  ``max_gap_s`` (10 minutes by default): after that long the cart may be anywhere in
+  the store, and a longer gap says nothing more (without the cap a gap of years gives
+  variances no solver can factor).
 
 The smoother and the UKF use Gaussian versions of the same model
 (:func:`between_sigmas`, :func:`ukf_process_cov`).
@@ -39,17 +42,18 @@ def _reflect(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def split_dt(dt: float, cfg: MotionConfig) -> tuple[float, float]:
-    """(coherent part, gap part) of an elapsed time."""
+    """(coherent part, gap part) of an elapsed time; the gap part is at most ``max_gap_s``."""
     dt = max(float(dt), 0.0)
     c = min(dt, cfg.coherence_s)
-    return c, dt - c
+    return c, min(dt - c, cfg.max_gap_s)
 
 
 def heading_var(dt: float, cfg: MotionConfig) -> float:
     """Variance of the heading change over dt (random walk + turns on the spot + gap)."""
     c, g = split_dt(dt, cfg)
-    p_spin = 1.0 - math.exp(-cfg.spin_rate_per_s * max(dt, 0.0))
-    return (cfg.heading_sigma_rad_per_sqrt_s ** 2 * max(dt, 0.0) + p_spin * cfg.spin_sigma_rad ** 2
+    dt = c + g
+    p_spin = 1.0 - math.exp(-cfg.spin_rate_per_s * dt)
+    return (cfg.heading_sigma_rad_per_sqrt_s ** 2 * dt + p_spin * cfg.spin_sigma_rad ** 2
             + (cfg.gap_heading_sigma_rad_per_s * g) ** 2)
 
 
