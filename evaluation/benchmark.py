@@ -31,7 +31,7 @@ from carttrack.data import load_dataset  # noqa: E402
 from carttrack.evaluation import reference_for  # noqa: E402
 from carttrack.experiment import (evaluate_lovo, lower_bound_markdown, markdown_table,  # noqa: E402
                                   paper_table_ii_markdown, write_reports)
-from carttrack.features import EfficientNetLite0, FeatureStore  # noqa: E402
+from carttrack.features import EfficientNetLite0  # noqa: E402
 from carttrack.localizers.registry import make_localizer  # noqa: E402
 from carttrack.pipeline import store_context  # noqa: E402
 from carttrack.trackers import TRACKER_NAMES, make_tracker  # noqa: E402

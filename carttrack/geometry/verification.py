@@ -217,7 +217,6 @@ def refine_frame(pos_m: np.ndarray, heading_rad: np.ndarray, inliers: np.ndarray
                  raw_yaw: np.ndarray, raw_bearing: np.ndarray, bearing_ok: np.ndarray, camera: PinholeCamera,
                  cfg: VerifySection) -> FrameRefinement:
     """Re-rank one frame's candidates (k,), correct their headings, refine the pose."""
-    k = len(pos_m)
     head = np.array(heading_rad, float)
     head[verified] = wrap_rad(head[verified] + camera.heading_change_rad(raw_yaw[verified]))
     ver_idx = np.nonzero(verified)[0]

@@ -43,7 +43,6 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import DataError
 from ..features import IMAGE_SIZE_WH, FeatureStore
-from ..measurement import Measurements
 from ..models import ModelCache, reference_key
 from .retrieval import RetrievalIndex, RetrievalSearch
 

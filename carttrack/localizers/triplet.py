@@ -35,7 +35,6 @@ from ..angles import angle_diff_rad
 from ..cache import stable_hash
 from ..data import Video
 from ..features import FeatureStore
-from ..measurement import Measurements
 from ..models import ModelCache, reference_key, seed_everything, state_dict_nbytes
 from .retrieval import RetrievalIndex, RetrievalSearch
 
