@@ -29,6 +29,7 @@ sys.path.insert(0, str(HERE.parent))
 from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
 from carttrack.data import load_dataset  # noqa: E402
 from carttrack.evaluation import reference_for  # noqa: E402
+from carttrack.localizers.retrieval import DEFAULT_INDEX  # noqa: E402
 from carttrack.experiment import (evaluate_lovo, lower_bound_markdown, markdown_table,  # noqa: E402
                                   paper_table_ii_markdown, write_reports)
 from carttrack.features import EfficientNetLite0  # noqa: E402
@@ -194,8 +195,10 @@ def main(argv=None) -> int:
               f"- data: {args.data} (labelled videos {','.join(map(str, ds.labelled_ids))}; "
               f"unlabelled {','.join(map(str, ds.blind_ids))})\n"
               f"- machine: {machine()}\n- date: {started.isoformat(timespec='seconds')}\n"
-              f"- localizer: 1-NN retrieval on EfficientNet-Lite0 global features (top-{args.k} candidates); "
-              "every tracker consumes the same measurements of the same frames\n"
+              f"- localizer: 1-NN retrieval on EfficientNet-Lite0 global features (ONNX Runtime; the default "
+              f"`{DEFAULT_INDEX}` index; top-{args.k} candidates), geometrically verified (the default of `run` and "
+              "`evaluate`; `evaluation/geometry_benchmark.py` compares verification on and off); every tracker "
+              "consumes the same measurements of the same frames\n"
               f"- evaluation wall time (features cached): {t_eval:.0f} s\n\n")
     out_dir = args.out / f"benchmark_artifacts{suffix}"
     write_reports(ev, out_dir, "cnn+tc" if "tc" in trackers else None, header)
