@@ -189,10 +189,28 @@ def main(argv=None) -> int:
     ap.add_argument("--timing-frames", type=int, default=300)
     ap.add_argument("--videos", default=",".join(map(str, VIDEOS)), help="held-out videos (default: all five)")
     ap.add_argument("--out-name", default="results_geometry.md")
+    ap.add_argument("--timing-only", action="store_true",
+                    help="only the time-per-frame section (on a quiet machine), into results_geometry_timing.md")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     cache = default_cache_dir()
     ds = load_dataset(args.data)
+    if args.timing_only:
+        load0 = os.getloadavg()
+        started = datetime.datetime.now()
+        geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
+        t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
+        md = (f"# Geometric verification: time per frame\n\n"
+              f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+              f"- machine: {machine()}; load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end\n"
+              f"- date: {started.isoformat(timespec='seconds')}\n\n"
+              f"First {args.timing_frames} frames of video 6 against its references, fresh verifier (no memo, no "
+              "cache), references' local features precomputed, 1 OpenCV thread.\n\n" + t_md +
+              "\nAccuracy of the top-1 verified candidate on the same frames, per setting:\n\n" + acc_md)
+        out = atomic_write_text(args.out / "results_geometry_timing.md", md)
+        print(md)
+        print(f"written {out}")
+        return 0
     trackers = [t for t in args.trackers.split(",") if t]
     locs = [x for x in args.localizers.split(",") if x]
     started = datetime.datetime.now()
