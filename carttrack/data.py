@@ -220,19 +220,24 @@ class LineCounter:
         return line
 
 
-def csv_rows(path: Path, lines):
-    """``(line number, fields)`` of CSV lines; a csv module error (e.g. a field over its
-    size limit) becomes a :class:`DataError` naming the file and the line."""
-    counter = LineCounter(lines)
-    reader = csv.reader(counter)
+def reader_rows(path: Path, reader, counter: "LineCounter"):
+    """``(line number, row)`` of a csv reader (plain or Dict) over ``counter``; a csv
+    module error (e.g. a field over its size limit) becomes a :class:`DataError` naming
+    the file and the line."""
     while True:
         try:
-            fields = next(reader)
+            row = next(reader)
         except StopIteration:
             return
         except csv.Error as e:
             raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
-        yield reader.line_num, fields
+        yield reader.line_num, row
+
+
+def csv_rows(path: Path, lines):
+    """``(line number, fields)`` of CSV lines (see :func:`reader_rows`)."""
+    counter = LineCounter(lines)
+    return reader_rows(path, csv.reader(counter), counter)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

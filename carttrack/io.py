@@ -36,7 +36,7 @@ import numpy as np
 
 from .angles import wrap_rad
 from .cache import atomic_write_text
-from .data import COORD_LIMIT_M, LineCounter, short_repr, name_problem, parse_name
+from .data import COORD_LIMIT_M, LineCounter, name_problem, parse_name, reader_rows, short_repr
 from .errors import CarttrackError, DataError
 from .measurement import Measurements, Trajectory
 
@@ -123,17 +123,7 @@ def _rows(path: Path, text: str):
         raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
     cols = [c.strip() for c in (fieldnames or [])]
     reader.fieldnames = cols
-
-    def gen():
-        while True:
-            try:
-                row = next(reader)
-            except StopIteration:
-                return
-            except csv.Error as e:
-                raise DataError(path, f"malformed CSV: {e}", line=counter.taken) from None
-            yield reader.line_num, row
-    return cols, gen()
+    return cols, reader_rows(path, reader, counter)
 
 
 def read_predictions(path: str | Path, source: str | None = None, allow_unknown_cov: bool = False) -> Measurements:
