@@ -195,13 +195,13 @@ def main(argv=None) -> int:
     cv2.setNumThreads(1)
     cache = default_cache_dir()
     ds = load_dataset(args.data)
+    started = datetime.datetime.now()
+    load0 = os.getloadavg()
+    geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
+    command = f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
     if args.timing_only:
-        load0 = os.getloadavg()
-        started = datetime.datetime.now()
-        geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
         t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
-        md = (f"# Geometric verification: time per frame\n\n"
-              f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+        md = ("# Geometric verification: time per frame\n\n" + command +
               f"- machine: {machine()}; load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end\n"
               f"- date: {started.isoformat(timespec='seconds')}\n\n"
               f"First {args.timing_frames} frames of video 6 against its references, fresh verifier (no memo, no "
@@ -213,9 +213,6 @@ def main(argv=None) -> int:
         return 0
     trackers = [t for t in args.trackers.split(",") if t]
     locs = [x for x in args.localizers.split(",") if x]
-    started = datetime.datetime.now()
-    load0 = os.getloadavg()
-    geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
     t0 = time.perf_counter()
     videos = [int(v) for v in args.videos.split(",")]
     ev = evaluate_lovo(ds, locs, trackers, args.k, cache, args.seed, videos=videos, verify="both",
@@ -223,8 +220,7 @@ def main(argv=None) -> int:
     t_eval = time.perf_counter() - t0
     tm = geo.timing
     t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
-    md = (f"# Geometric verification of the retrieval candidates (issue 10)\n\n"
-          f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+    md = ("# Geometric verification of the retrieval candidates (issue 10)\n\n" + command +
           f"- data: {args.data}; leave-one-video-out over videos {','.join(map(str, videos))}\n"
           f"- machine: {machine()}; SHARED with other jobs (load average {load0[0]:.1f} at the start, "
           f"{os.getloadavg()[0]:.1f} at the end, on 2 cores): absolute timings are inflated, compare rows of "
