@@ -7,7 +7,6 @@ import logging
 
 import numpy as np
 
-from ..angles import circular_mean_rad, wrap_rad
 from ..config import MapConfig, MeasurementConfig
 from ..measurement import Measurements
 from .calibration import fit_measurement_model
@@ -35,19 +34,6 @@ def build_model(context, cfg: MeasurementConfig, map_prior: MapPrior) -> Measure
 def measurement_bounds(meas: Measurements, margin_m: float = 5.0) -> np.ndarray:
     p = meas.pos_m[meas.valid]
     return np.stack([p.min(0) - margin_m, p.max(0) + margin_m])
-
-
-def weighted_pose_stats(xy: np.ndarray, heading: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Weighted mean position, circular mean heading and (3, 3) covariance in
-    (x, y, heading) with wrapped heading residuals."""
-    w = w / w.sum()
-    mu = w @ xy
-    h = float(circular_mean_rad(heading, w))
-    r = np.empty((len(xy), 3))
-    r[:, :2] = xy - mu
-    r[:, 2] = wrap_rad(heading - h)
-    cov = (r * w[:, None]).T @ r
-    return mu, h, cov
 
 
 @contextlib.contextmanager
