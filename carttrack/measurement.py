@@ -12,6 +12,8 @@ fast. Candidates are sorted best first (rank 0 = the localizer's own estimate).
   external file with covariance columns); None for retrieval.
 * ``ref_index``: optional index of the reference frame each candidate came from.
 * ``source``: provenance, e.g. ``"retrieval:effnet-lite0-<hash>"``.
+* ``odometry``: optional :class:`~carttrack.odometry.Odometry` (relative motion between
+  consecutive frames, from the images or the user); None when there is none.
 * ``evidence``: optional :class:`GeometricEvidence` of the geometric verification
   (:mod:`carttrack.geometry.verification`); None when the candidates were not verified.
 
@@ -34,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .angles import wrap_rad
+from .odometry import Odometry
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,7 @@ class Measurements:
     ref_index: np.ndarray | None = None  # (N, K) int
     source: str = ""
     evidence: GeometricEvidence | None = None
+    odometry: Odometry | None = None   # relative motion between consecutive frames (carttrack.odometry)
 
     def __post_init__(self):
         n = len(self.names)
@@ -106,6 +110,8 @@ class Measurements:
             raise ValueError(f"cov has shape {self.cov.shape}, expected ({n}, {k}, 3, 3)")
         if self.evidence is not None:
             self.evidence.check(n, k)
+        if self.odometry is not None:
+            self.odometry.check(n)
         if n and not self.valid[:, 0].all():
             raise ValueError("every frame needs at least one candidate (valid[:, 0] must be True)")
 
@@ -126,7 +132,7 @@ class Measurements:
         return Measurements(self.names, self.t_s, self.pos_m[:, :k], self.heading_rad[:, :k], self.score[:, :k],
                             self.valid[:, :k], None if self.cov is None else self.cov[:, :k],
                             None if self.ref_index is None else self.ref_index[:, :k], self.source,
-                            None if self.evidence is None else self.evidence.top(k))
+                            None if self.evidence is None else self.evidence.top(k), self.odometry)
 
     def best(self) -> "Trajectory":
         """The rank-0 candidate of every frame: the localizer's own per-frame estimate."""

@@ -405,4 +405,4 @@ def apply_verification(meas: Measurements, tab: PairTable, camera: PinholeCamera
             pos[i, c + m:], head[i, c + m:], score[i, c + m:] = pos[i, last], head[i, last], score[i, last]
             ref[i, c + m:] = ref[i, c + m - 1]
     ev = GeometricEvidence(out_inl, out_ver, refined, rcov)
-    return Measurements(meas.names, meas.t_s, pos, head, score, valid, None, ref, meas.source + "/verified", ev)
+    return Measurements(meas.names, meas.t_s, pos, head, score, valid, None, ref, meas.source + "/verified", ev, meas.odometry)
