@@ -220,15 +220,53 @@ class VerifyConfig:
     local_features: LocalFeatureSection = field(default_factory=LocalFeatureSection)
 
 
+@dataclass(frozen=True)
+class OdometrySection:
+    """Visual odometry between consecutive frames (carttrack/geometry/odometry.py)."""
+
+    ratio: float = 0.8                   # Lowe ratio test on RootSIFT distances
+    min_matches: int = 12                # fewer ratio-test matches: the step is empty (no RANSAC)
+    ransac: str = "usac_fast"            # cv2.findEssentialMat method: usac_fast, usac_default, usac_magsac or ransac
+    ransac_threshold_px: float = 1.0     # RANSAC inlier threshold (pixels at 256x144)
+    ransac_confidence: float = 0.999     # RANSAC confidence
+    ransac_max_iters: int = 500          # RANSAC iteration cap
+    min_inliers: int = 20                # fewer essential-matrix inliers: the step is empty
+    min_inlier_ratio: float = 0.3        # ... or less than this share of the matches: empty
+    static_flow_px: float = 0.7          # median match displacement below this: a standing cart (rotation 0, no direction)
+    min_parallax_px: float = 1.5         # median rotation-compensated displacement below this: rotation only, no direction
+    max_dt_s: float = 1.5                # a step longer than this (a time gap) is empty
+    max_turn_rate_deg_per_s: float = 90.0  # |heading change| beyond this rate times dt: implausible, the step is empty
+    calibration_steps: int = 1500        # consecutive reference steps (evenly sampled) that calibrate the sigmas
+    calibration_min_step_m: float = 0.1  # the direction's sigma is calibrated on steps moving at least this far
+    calibration_bins: int = 6            # inlier-count bins of the sigma fit (sigma = a * inliers^b per bin quantiles)
+    coverage: float = 0.683              # the sigmas are scaled so that |error| <= sigma on this share of the steps
+    min_sigma_theta_deg: float = 0.05    # lower bound of the heading-change sigma
+    min_sigma_dir_deg: float = 1.0       # lower bound of the direction sigma
+    default_sigma_theta_deg: float = 1.0  # heading-change sigma when the reference set calibrates nothing
+    default_sigma_dir_deg: float = 30.0  # direction sigma when the reference set calibrates nothing
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """``configs/odometry.toml``. ``[camera]`` and ``[local_features]`` are the sections of
+    ``configs/verify.toml``: with equal values odometry and verification share one
+    local-feature cache and one camera calibration."""
+
+    odometry: OdometrySection = field(default_factory=OdometrySection)
+    camera: CameraSection = field(default_factory=CameraSection)
+    local_features: LocalFeatureSection = field(default_factory=LocalFeatureSection)
+
+
 CONFIG_CLASSES = {"pf": PFConfig, "smoother": SmootherConfig, "fixedlag": SmootherConfig, "ukf": UKFConfig,
-                  "verify": VerifyConfig}
+                  "verify": VerifyConfig, "odometry": OdometryConfig}
 CONFIG_FILES = {"pf": "pf.toml", "smoother": "smoother.toml", "fixedlag": "smoother.toml", "ukf": "ukf.toml",
-                "verify": "verify.toml"}
+                "verify": "verify.toml", "odometry": "odometry.toml"}
 CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("smoother", "association"): ("em", "max-mixture"),
            ("fixedlag", "method"): ("incremental", "batch"),
            ("verify", "matcher"): ("matmul", "bf"),
-           ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac")}
+           ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac"),
+           ("odometry", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac")}
 
 
 NUMERIC_LIMIT = 1e6  # every int and float key lies in [-NUMERIC_LIMIT, NUMERIC_LIMIT] unless its field says otherwise
@@ -408,6 +446,31 @@ def _validate_verify(cfg, path) -> None:
         bad("local_features.contrast_threshold", "must be positive")
 
 
+def _validate_odometry(cfg, path) -> None:
+    """Range checks of the odometry config (its [camera] and [local_features] as in verify)."""
+    def bad(key, rule):
+        raise ConfigError(f"{path}: key {key!r} {rule}")
+    o = cfg.odometry
+    for k in ("min_matches", "ransac_max_iters", "calibration_steps", "calibration_bins"):
+        if getattr(o, k) < 1:
+            bad(f"odometry.{k}", "must be at least 1")
+    if o.min_matches < 5:
+        bad("odometry.min_matches", "must be at least 5 (the essential matrix needs 5 points)")
+    for k in ("ransac_threshold_px", "max_dt_s", "max_turn_rate_deg_per_s", "min_sigma_theta_deg", "min_sigma_dir_deg",
+              "default_sigma_theta_deg", "default_sigma_dir_deg"):
+        if not getattr(o, k) > 0:
+            bad(f"odometry.{k}", "must be positive")
+    for k in ("ratio", "ransac_confidence", "coverage"):
+        if not 0 < getattr(o, k) < 1:
+            bad(f"odometry.{k}", "must lie in (0, 1)")
+    if not 0 <= o.min_inlier_ratio <= 1:
+        bad("odometry.min_inlier_ratio", "must lie in [0, 1]")
+    for k in ("min_inliers", "static_flow_px", "min_parallax_px", "calibration_min_step_m"):
+        if getattr(o, k) < 0:
+            bad(f"odometry.{k}", "must be non-negative")
+    _validate_verify(VerifyConfig(camera=cfg.camera, local_features=cfg.local_features), path)
+
+
 def config_class(tracker: str):
     try:
         return CONFIG_CLASSES[tracker]
@@ -429,6 +492,8 @@ def parse_config(tracker: str, data: dict, path: str | Path = "<config>"):
     cfg = _build(cls, data, path)
     if cls is VerifyConfig:
         _validate_verify(cfg, path)
+    elif cls is OdometryConfig:
+        _validate_odometry(cfg, path)
     else:
         _validate(cfg, path)
     return cfg

@@ -1,0 +1,372 @@
+"""Visual odometry between consecutive frames of a video.
+
+For every step ``i`` (frame ``i - 1`` to frame ``i``) the local features of the two
+frames (:mod:`carttrack.geometry.local_features`, the cache verification uses) are
+matched (RootSIFT, Lowe ratio test, :func:`~carttrack.geometry.verification.ratio_matches`)
+and :func:`~carttrack.geometry.verification.two_view` (``cv2.findEssentialMat`` with
+USAC + ``cv2.recoverPose``, the camera calibrated on the reference videos by
+:func:`~carttrack.geometry.calibrate.calibrate_camera`) gives the relative yaw and the
+bearing of the later camera seen from the earlier one. With the calibrated sign
+conventions of :class:`~carttrack.geometry.camera.PinholeCamera`:
+
+* ``dtheta_rad = yaw_sign * raw yaw`` (the heading change);
+* ``dir_rad = lateral_sign * raw bearing``: the direction of the displacement in the
+  earlier body frame, ``atan2(left, forward)`` (0 ahead, pi backwards).
+
+Each step is one of (``StepKind``):
+
+* ``FULL``: rotation and direction;
+* ``ROTATION``: rotation only, no direction: a standing cart (median flow below
+  ``static_flow_px``: rotation 0) or no parallax (the rotation alone explains the
+  matches: median rotation-compensated displacement below ``min_parallax_px``);
+* ``EMPTY``: nothing, for one of the reasons of ``REASONS``: a time gap
+  (``dt > max_dt_s``), too few matches or inliers, a failed RANSAC, an implausible
+  turn (``|dtheta| > max_turn_rate_deg_per_s * dt``). Step 0 is always empty.
+
+The standard deviations are calibrated on the labelled reference videos (never on the
+query): on ``calibration_steps`` consecutive reference steps the absolute errors against
+the labelled heading change (and direction of the displacement, on steps moving at
+least ``calibration_min_step_m``) are binned by inlier count; a power law
+``sigma = a * inliers^b`` (b <= 0) is fitted to the per-bin ``coverage`` quantiles,
+then scaled so that ``|error| <= sigma`` holds on ``coverage`` of the steps (68.3 %:
+the one-sigma coverage of a normal). The calibration is cached under
+``CACHE/odometry`` (JSON, content-keyed by the features' parameters, the config, the
+camera and the reference set; written atomically).
+
+>>> vo = VisualOdometry.from_file(None, cache_dir)
+>>> odo = vo.estimate(video, reference_videos)   # carttrack.odometry.Odometry
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter, defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..angles import wrap_rad
+from ..cache import atomic_write_text, stable_hash
+from ..config import OdometryConfig, VerifySection, load_config
+from ..odometry import Odometry
+from .calibrate import calibrate_camera
+from .camera import PinholeCamera
+from .local_features import LocalFeatureSet, LocalFeatureStore, SiftExtractor
+from .verification import (FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, YAW_TOO_LARGE, ratio_matches,
+                           root_sift, two_view)
+
+log = logging.getLogger(__name__)
+log.addHandler(logging.NullHandler())
+
+EMPTY, ROTATION, FULL = 0, 1, 2
+KIND_NAMES = {EMPTY: "empty", ROTATION: "rotation-only", FULL: "full"}
+# why a step is what it is
+R_FULL, R_STATIC, R_NO_PARALLAX, R_FIRST, R_GAP, R_FEW_MATCHES, R_FEW_INLIERS, R_RANSAC, R_TURN = range(9)
+REASONS = {R_FULL: "full", R_STATIC: "standing", R_NO_PARALLAX: "no parallax", R_FIRST: "first frame",
+           R_GAP: "time gap", R_FEW_MATCHES: "too few matches", R_FEW_INLIERS: "too few inliers",
+           R_RANSAC: "RANSAC failed", R_TURN: "implausible turn"}
+CALIBRATION_VERSION = 1
+MIN_CALIBRATION_SAMPLES = 20
+
+
+@dataclass(frozen=True)
+class SigmaModel:
+    """``sigma = max(floor, a * inliers ** b)`` (radians)."""
+
+    a: float
+    b: float
+    floor: float
+    samples: int = 0
+
+    def __call__(self, inliers) -> np.ndarray:
+        n = np.maximum(np.asarray(inliers, float), 1.0)
+        return np.maximum(self.floor, self.a * n ** self.b)
+
+
+def fit_sigma(abs_err: np.ndarray, inliers: np.ndarray, bins: int, coverage: float, floor: float,
+              default: float) -> SigmaModel:
+    """A power law in the inlier count through the per-bin ``coverage`` quantiles of
+    ``abs_err`` (robust to the tail), scaled so that ``abs_err <= sigma`` on ``coverage``
+    of the samples. ``default`` (constant) with fewer than ``MIN_CALIBRATION_SAMPLES``."""
+    e = np.asarray(abs_err, float)
+    n = np.maximum(np.asarray(inliers, float), 1.0)
+    ok = np.isfinite(e) & np.isfinite(n)
+    e, n = e[ok], n[ok]
+    if len(e) < MIN_CALIBRATION_SAMPLES:
+        return SigmaModel(float(max(default, floor)), 0.0, float(floor), int(len(e)))
+    b = 0.0
+    nb = int(min(bins, len(e) // 10))
+    if nb >= 2:
+        order = np.argsort(n, kind="stable")
+        groups = [g for g in np.array_split(order, nb) if len(g)]
+        x = np.log([np.median(n[g]) for g in groups])
+        y = np.log([max(np.quantile(e[g], coverage), 1e-9) for g in groups])
+        if np.ptp(x) > 1e-6:
+            b = float(np.clip(np.polyfit(x, y, 1, w=np.sqrt([len(g) for g in groups]))[0], -2.0, 0.0))
+    shape = n ** b
+    a = float(np.quantile(e / shape, coverage))
+    a = max(a, 1e-9)
+    return SigmaModel(a, b, float(floor), int(len(e)))
+
+
+@dataclass(frozen=True)
+class OdometryCalibration:
+    theta: SigmaModel
+    dir: SigmaModel
+    info: dict
+
+    def to_json(self) -> str:
+        return json.dumps({"theta": asdict(self.theta), "dir": asdict(self.dir), "info": self.info}, indent=1)
+
+    @classmethod
+    def from_json(cls, text: str) -> "OdometryCalibration":
+        d = json.loads(text)
+        return cls(SigmaModel(**d["theta"]), SigmaModel(**d["dir"]), d["info"])
+
+
+@dataclass(frozen=True)
+class OdometrySteps:
+    """Per-step results of one video (arrays of length N; step 0 empty)."""
+
+    kind: np.ndarray          # EMPTY / ROTATION / FULL
+    reason: np.ndarray        # R_* codes
+    matches: np.ndarray
+    inliers: np.ndarray
+    dt_s: np.ndarray
+    dtheta_rad: np.ndarray    # NaN where empty
+    dir_rad: np.ndarray       # NaN unless full
+    sigma_theta_rad: np.ndarray
+    sigma_dir_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kind)
+
+    def odometry(self, source: str = "visual") -> Odometry:
+        n = len(self)
+        return Odometry(self.dtheta_rad, self.sigma_theta_rad, np.full((n, 2), np.nan), np.full(n, np.nan),
+                        self.dir_rad, self.sigma_dir_rad, source)
+
+    def summary(self) -> str:
+        k = Counter(self.kind.tolist())
+        r = Counter(self.reason[self.kind == EMPTY].tolist())
+        why = ", ".join(f"{REASONS[c]} {m}" for c, m in sorted(r.items()))
+        return (f"{len(self)} steps: {k.get(FULL, 0)} full, {k.get(ROTATION, 0)} rotation-only "
+                f"({int(np.sum(self.reason == R_STATIC))} standing), {k.get(EMPTY, 0)} empty ({why})")
+
+
+class VisualOdometry:
+    """Visual odometry of videos; the camera and the sigmas calibrated once per
+    reference set (memoised, and cached on disk when ``cache_dir`` is given)."""
+
+    def __init__(self, cfg: OdometryConfig | None = None, cache_dir: Path | None = None, progress: bool = False,
+                 seed: int = 0, store: LocalFeatureStore | None = None):
+        self.cfg = cfg if cfg is not None else OdometryConfig()
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.progress = progress
+        self.store = store or LocalFeatureStore(SiftExtractor(self.cfg.local_features), self.cache_dir, progress)
+        self.seed = int(seed)
+        self._cameras: dict[str, PinholeCamera] = {}
+        self._calibrations: dict[str, OdometryCalibration] = {}
+        self.timing = defaultdict(float)  # "pairs", "match_s", "geometry_s"
+
+    @classmethod
+    def from_file(cls, config_path: Path | None, cache_dir: Path | None = None, progress: bool = False,
+                  seed: int = 0) -> "VisualOdometry":
+        return cls(load_config("odometry", config_path), cache_dir, progress, seed)
+
+    # -- settings -------------------------------------------------------------------
+    @property
+    def pair_section(self) -> VerifySection:
+        """The two-view settings as the verification's section (the camera calibration
+        then shares its cache with the verification's when the values agree)."""
+        o = self.cfg.odometry
+        return VerifySection(ratio=o.ratio, min_matches=o.min_matches, ransac=o.ransac,
+                             ransac_threshold_px=o.ransac_threshold_px, ransac_confidence=o.ransac_confidence,
+                             ransac_max_iters=o.ransac_max_iters, min_inliers=o.min_inliers,
+                             min_inlier_ratio=o.min_inlier_ratio, static_flow_px=o.static_flow_px,
+                             min_parallax_px=o.min_parallax_px)
+
+    @staticmethod
+    def _set_key(reference) -> str:
+        return stable_hash([[int(v.video_id), len(v), stable_hash(list(v.names))] for v in reference])
+
+    def camera(self, reference) -> PinholeCamera:
+        """The camera calibrated on ``reference`` (labelled videos), memoised per set."""
+        key = self._set_key(reference)
+        if key not in self._cameras:
+            self._cameras[key] = calibrate_camera(list(reference), self.store, self.cfg.camera, self.pair_section,
+                                                  self.cache_dir, self.seed)
+        return self._cameras[key]
+
+    # -- the steps ------------------------------------------------------------------
+    def raw_steps(self, fs: LocalFeatureSet, t_s: np.ndarray, pairs: np.ndarray, camera: PinholeCamera):
+        """Two-view geometry of the frame pairs ``pairs`` (m, 2) (earlier, later) of one
+        video: matches, inliers, status, raw yaw and bearing."""
+        sec = self.pair_section
+        m = len(pairs)
+        matches = np.zeros(m, np.int32)
+        inliers = np.zeros(m, np.int32)
+        status = np.full(m, FEW_MATCHES, np.int8)
+        yaw = np.zeros(m)
+        bear = np.zeros(m)
+        rs_cache: dict[int, np.ndarray] = {}
+        for j, (a, b) in enumerate(np.asarray(pairs, int)):
+            ka, da = fs.get(int(a))
+            kb, db = fs.get(int(b))
+            if len(ka) < sec.min_matches or len(kb) < sec.min_matches:
+                continue
+            t0 = time.perf_counter()
+            for f, d in ((int(a), da), (int(b), db)):
+                if f not in rs_cache:
+                    rs_cache[f] = root_sift(d)
+            iq, ir = ratio_matches(rs_cache[int(b)] @ rs_cache[int(a)].T, sec.ratio)
+            t1 = time.perf_counter()
+            g = two_view(ka[ir], kb[iq], camera, sec)
+            self.timing["match_s"] += t1 - t0
+            self.timing["geometry_s"] += time.perf_counter() - t1
+            self.timing["pairs"] += 1
+            matches[j], inliers[j], status[j], yaw[j], bear[j] = g.matches, g.inliers, g.status, g.raw_yaw_rad, \
+                g.raw_bearing_rad
+            if len(rs_cache) > 4:  # consecutive pairs: keep the later frame only
+                for f in [f for f in rs_cache if f not in (int(a), int(b))]:
+                    del rs_cache[f]
+        dt = np.asarray(t_s, float)[pairs[:, 1]] - np.asarray(t_s, float)[pairs[:, 0]] if m else np.zeros(0)
+        return matches, inliers, status, yaw, bear, dt
+
+    def classify(self, matches, inliers, status, dtheta, dt):
+        """Kind and reason of each step (arrays)."""
+        o = self.cfg.odometry
+        m = len(status)
+        kind = np.full(m, EMPTY, np.int8)
+        reason = np.full(m, R_FEW_MATCHES, np.int8)
+        few_inl = (inliers < o.min_inliers) | (inliers < o.min_inlier_ratio * np.maximum(matches, 1))
+        turn = np.abs(dtheta) > np.radians(o.max_turn_rate_deg_per_s) * np.maximum(dt, 0.0)
+        gap = ~(dt > 0) | (dt > o.max_dt_s)
+        moving = status == OK
+        rot = (status == STATIC) | (status == NO_PARALLAX)
+        for j in range(m):
+            if gap[j]:
+                reason[j] = R_GAP
+            elif status[j] == FEW_MATCHES:
+                reason[j] = R_FEW_MATCHES
+            elif status[j] == RANSAC_FAILED:
+                reason[j] = R_RANSAC
+            elif status[j] == YAW_TOO_LARGE or ((moving[j] or rot[j]) and turn[j]):
+                reason[j] = R_TURN
+            elif few_inl[j]:
+                reason[j] = R_FEW_INLIERS
+            elif moving[j]:
+                kind[j], reason[j] = FULL, R_FULL
+            elif rot[j]:
+                kind[j], reason[j] = ROTATION, (R_STATIC if status[j] == STATIC else R_NO_PARALLAX)
+        return kind, reason
+
+    def _evaluate(self, fs: LocalFeatureSet, t_s, pairs, camera: PinholeCamera):
+        matches, inliers, status, yaw, bear, dt = self.raw_steps(fs, t_s, pairs, camera)
+        dtheta = wrap_rad(camera.heading_change_rad(yaw))
+        direction = wrap_rad(camera.lateral_sign * bear)
+        kind, reason = self.classify(matches, inliers, status, dtheta, dt)
+        return matches, inliers, dt, kind, reason, dtheta, direction
+
+    # -- calibration ----------------------------------------------------------------
+    def calibration(self, reference, camera: PinholeCamera | None = None) -> OdometryCalibration:
+        """The sigma models fitted on consecutive steps of ``reference`` (labelled)."""
+        camera = camera if camera is not None else self.camera(reference)
+        o = self.cfg.odometry
+        reference = [v for v in reference if v.labelled and len(v) >= 2]
+        sets = [self.store.video_features(v) for v in reference]
+        key = stable_hash({"v": CALIBRATION_VERSION, "odometry": asdict(o), "features": self.store.extractor.params,
+                           "camera": [round(camera.focal_px, 6), list(camera.principal_px), camera.yaw_sign,
+                                      camera.lateral_sign, list(camera.size_wh)],
+                           "videos": [[int(v.video_id), stable_hash(list(v.names)),
+                                       stable_hash(np.round(v.pos_m, 4).tolist()),
+                                       stable_hash(np.round(v.heading_rad, 5).tolist())] for v in reference],
+                           "sets": [stable_hash([int(s.offsets[-1]), s.keypoints_px[:50].tolist()]) for s in sets]})
+        if key in self._calibrations:
+            return self._calibrations[key]
+        path = self.cache_dir / "odometry" / f"{key}.json" if self.cache_dir is not None else None
+        if path is not None and path.is_file():
+            try:
+                cal = OdometryCalibration.from_json(path.read_text())
+                self._calibrations[key] = cal
+                log.info("odometry calibration from cache %s", path)
+                return cal
+            except (OSError, ValueError, KeyError, TypeError):
+                log.warning("unreadable odometry calibration %s: recomputing", path)
+        cand = []
+        for vi, v in enumerate(reference):
+            a = np.arange(len(v) - 1)
+            dt = v.t_s[a + 1] - v.t_s[a]
+            ok = (dt > 0) & (dt <= o.max_dt_s)
+            cand += [(vi, int(x)) for x in a[ok]]
+        if len(cand) > o.calibration_steps:
+            cand = [cand[i] for i in np.unique(np.linspace(0, len(cand) - 1, o.calibration_steps).astype(int))]
+        th_err, th_inl, dir_err, dir_inl = [], [], [], []
+        by_video: dict[int, list[int]] = defaultdict(list)
+        for vi, a in cand:
+            by_video[vi].append(a)
+        for vi, starts in by_video.items():
+            v = reference[vi]
+            pairs = np.column_stack([starts, np.asarray(starts) + 1])
+            _, inl, _, kind, _, dth, dirr = self._evaluate(sets[vi], v.t_s, pairs, camera)
+            lab_dth = wrap_rad(v.heading_rad[pairs[:, 1]] - v.heading_rad[pairs[:, 0]])
+            dp = v.pos_m[pairs[:, 1]] - v.pos_m[pairs[:, 0]]
+            h0 = v.heading_rad[pairs[:, 0]]
+            fwd = np.cos(h0) * dp[:, 0] + np.sin(h0) * dp[:, 1]
+            left = -np.sin(h0) * dp[:, 0] + np.cos(h0) * dp[:, 1]
+            lab_dir = np.arctan2(left, fwd)
+            has = kind != EMPTY
+            th_err += np.abs(wrap_rad(dth[has] - lab_dth[has])).tolist()
+            th_inl += inl[has].tolist()
+            full = (kind == FULL) & (np.hypot(fwd, left) >= o.calibration_min_step_m)
+            dir_err += np.abs(wrap_rad(dirr[full] - lab_dir[full])).tolist()
+            dir_inl += inl[full].tolist()
+        theta = fit_sigma(np.array(th_err), np.array(th_inl), o.calibration_bins, o.coverage,
+                          np.radians(o.min_sigma_theta_deg), np.radians(o.default_sigma_theta_deg))
+        dirm = fit_sigma(np.array(dir_err), np.array(dir_inl), o.calibration_bins, o.coverage,
+                         np.radians(o.min_sigma_dir_deg), np.radians(o.default_sigma_dir_deg))
+        info = {"videos": [int(v.video_id) for v in reference], "steps": len(cand), "theta_samples": len(th_err),
+                "dir_samples": len(dir_err),
+                "theta_median_abs_err_deg": float(np.degrees(np.median(th_err))) if th_err else None,
+                "dir_median_abs_err_deg": float(np.degrees(np.median(dir_err))) if dir_err else None,
+                "camera_focal_px": float(camera.focal_px), "yaw_sign": int(camera.yaw_sign),
+                "lateral_sign": int(camera.lateral_sign)}
+        cal = OdometryCalibration(theta, dirm, info)
+        log.info("odometry sigmas calibrated on videos %s (%d steps): theta %.3g * n^%.2f deg, dir %.3g * n^%.2f deg",
+                 info["videos"], len(cand), np.degrees(theta.a), theta.b, np.degrees(dirm.a), dirm.b)
+        if path is not None:
+            atomic_write_text(path, cal.to_json())
+        self._calibrations[key] = cal
+        return cal
+
+    # -- the query ------------------------------------------------------------------
+    def steps(self, video, reference) -> OdometrySteps:
+        """Every step of ``video`` (labels, if any, unused), with kinds and reasons."""
+        camera = self.camera(reference)
+        cal = self.calibration(reference, camera)
+        n = len(video)
+        fs = self.store.video_features(video)
+        if len(fs) != n or list(fs.names) != list(video.names):
+            raise ValueError(f"video {getattr(video, 'video_id', '?')}: local features do not match its frames")
+        pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)]) if n >= 2 else np.zeros((0, 2), int)
+        matches, inliers, dt, kind, reason, dth, dirr = self._evaluate(fs, np.asarray(video.t_s, float), pairs, camera)
+
+        def pad(a, fill, dtype=None):
+            return np.concatenate([np.full(1, fill, dtype or np.asarray(a).dtype), a]) if n else np.zeros(0, dtype)
+        kind, reason = pad(kind, EMPTY, np.int8), pad(reason, R_FIRST, np.int8)
+        matches, inliers, dt = pad(matches, 0, np.int32), pad(inliers, 0, np.int32), pad(dt, np.nan, float)
+        dth, dirr = pad(dth, np.nan, float), pad(dirr, np.nan, float)
+        has = kind != EMPTY
+        full = kind == FULL
+        out = OdometrySteps(kind, reason, matches, inliers, dt,
+                            np.where(has, dth, np.nan), np.where(full, dirr, np.nan),
+                            np.where(has, cal.theta(inliers), np.nan), np.where(full, cal.dir(inliers), np.nan))
+        log.info("visual odometry of video %s: %s", getattr(video, "video_id", "?"), out.summary())
+        return out
+
+    def estimate(self, video, reference) -> Odometry:
+        """The :class:`~carttrack.odometry.Odometry` of ``video`` (``len(video)`` steps),
+        the camera and the sigmas calibrated on ``reference`` (labelled videos)."""
+        return self.steps(video, reference).odometry()
