@@ -18,6 +18,11 @@ The geometric verification of retrieval candidates has a config of its own,
 ``configs/verify.toml`` (``load_config("verify", path)``, :class:`VerifyConfig`):
 ``[verify]`` (matching, RANSAC, thresholds, pose refinement), ``[camera]`` (the pinhole
 camera and its calibration) and ``[local_features]`` (SIFT; these keys key the cache).
+
+The visual odometry between consecutive frames has ``configs/odometry.toml``
+(``load_config("odometry", path)``, :class:`OdometryConfig`): ``[odometry]`` (matching,
+RANSAC, the validity of a step, the calibration of its sigmas) and the ``[camera]`` and
+``[local_features]`` sections of the verification (equal values share their caches).
 """
 from __future__ import annotations
 

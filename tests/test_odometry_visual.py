@@ -222,3 +222,30 @@ def test_odometry_config_file_mirrors_defaults_and_is_strict(tmp_path):
     with pytest.raises(ConfigError, match="ransac"):
         load_config("odometry", bad)
     assert replace(OdometryConfig().odometry, max_dt_s=2.0).max_dt_s == 2.0
+
+
+def test_one_frame_video_and_unlabelled_reference_fall_back(scene, tmp_path):
+    _, _, query = scene
+    vo = VisualOdometry(small_config(), None)
+    one = replace(query, names=query.names[:1], frame=query.frame[:1], image_paths=query.image_paths[:1],
+                  pos_m=None, heading_rad=None)
+    odo = vo.estimate(one, [])
+    assert len(odo) == 1 and not odo.has_rotation.any()
+    # no labelled reference: the config's camera and default sigmas, still an estimate
+    st = vo.steps(replace(query, pos_m=None, heading_rad=None), [])
+    assert not vo.camera([]).calibrated
+    has = st.kind != EMPTY
+    assert has.sum() >= 10
+    assert np.allclose(st.sigma_theta_rad[has], np.radians(vo.cfg.odometry.default_sigma_theta_deg))
+
+
+def test_every_key_of_odometry_toml_is_there_and_commented():
+    import dataclasses
+    lines = default_config_path("odometry").read_text().splitlines()
+    cfg = OdometryConfig()
+    for sec in dataclasses.fields(cfg):
+        for f in dataclasses.fields(getattr(cfg, sec.name)):
+            assert [ln for ln in lines if ln.split("=")[0].strip() == f.name], f"[{sec.name}] {f.name} missing"
+    for ln in lines:
+        if "=" in ln and not ln.lstrip().startswith("#"):
+            assert "#" in ln, f"odometry.toml: key without a comment: {ln!r}"

@@ -46,6 +46,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..angles import wrap_rad
 from ..cache import atomic_write_text, stable_hash
@@ -203,36 +204,35 @@ class VisualOdometry:
     # -- the steps ------------------------------------------------------------------
     def raw_steps(self, fs: LocalFeatureSet, t_s: np.ndarray, pairs: np.ndarray, camera: PinholeCamera):
         """Two-view geometry of the frame pairs ``pairs`` (m, 2) (earlier, later) of one
-        video: matches, inliers, status, raw yaw and bearing."""
+        video: matches, inliers, status, raw yaw and bearing, and the time step."""
         sec = self.pair_section
+        pairs = np.asarray(pairs, int).reshape(-1, 2)
         m = len(pairs)
         matches = np.zeros(m, np.int32)
         inliers = np.zeros(m, np.int32)
         status = np.full(m, FEW_MATCHES, np.int8)
         yaw = np.zeros(m)
         bear = np.zeros(m)
-        rs_cache: dict[int, np.ndarray] = {}
-        for j, (a, b) in enumerate(np.asarray(pairs, int)):
-            ka, da = fs.get(int(a))
-            kb, db = fs.get(int(b))
-            if len(ka) < sec.min_matches or len(kb) < sec.min_matches:
-                continue
-            t0 = time.perf_counter()
-            for f, d in ((int(a), da), (int(b), db)):
-                if f not in rs_cache:
-                    rs_cache[f] = root_sift(d)
-            iq, ir = ratio_matches(rs_cache[int(b)] @ rs_cache[int(a)].T, sec.ratio)
-            t1 = time.perf_counter()
-            g = two_view(ka[ir], kb[iq], camera, sec)
-            self.timing["match_s"] += t1 - t0
-            self.timing["geometry_s"] += time.perf_counter() - t1
-            self.timing["pairs"] += 1
-            matches[j], inliers[j], status[j], yaw[j], bear[j] = g.matches, g.inliers, g.status, g.raw_yaw_rad, \
-                g.raw_bearing_rad
-            if len(rs_cache) > 4:  # consecutive pairs: keep the later frame only
-                for f in [f for f in rs_cache if f not in (int(a), int(b))]:
-                    del rs_cache[f]
-        dt = np.asarray(t_s, float)[pairs[:, 1]] - np.asarray(t_s, float)[pairs[:, 0]] if m else np.zeros(0)
+        rs: dict[int, np.ndarray] = {}  # RootSIFT of the frames of the current pair
+        # one BLAS thread: a 300 x 300 product gains nothing from threads and loses up to 30x on busy cores
+        with threadpool_limits(limits=1, user_api="blas"):
+            for j, (a, b) in enumerate(pairs.tolist()):
+                ka, da = fs.get(a)
+                kb, db = fs.get(b)
+                if len(ka) < sec.min_matches or len(kb) < sec.min_matches:
+                    continue
+                t0 = time.perf_counter()
+                rs = {f: rs[f] if f in rs else root_sift(d) for f, d in ((a, da), (b, db))}
+                iq, ir = ratio_matches(rs[b] @ rs[a].T, sec.ratio)
+                t1 = time.perf_counter()
+                g = two_view(ka[ir], kb[iq], camera, sec)
+                self.timing["match_s"] += t1 - t0
+                self.timing["geometry_s"] += time.perf_counter() - t1
+                self.timing["pairs"] += 1
+                matches[j], inliers[j], status[j] = g.matches, g.inliers, g.status
+                yaw[j], bear[j] = g.raw_yaw_rad, g.raw_bearing_rad
+        t = np.asarray(t_s, float)
+        dt = t[pairs[:, 1]] - t[pairs[:, 0]] if m else np.zeros(0)
         return matches, inliers, status, yaw, bear, dt
 
     def classify(self, matches, inliers, status, dtheta, dt):
