@@ -127,7 +127,9 @@ def test_backwards_motion_points_backwards(scene, calibrated, tmp_path):
 def test_odometry_contract(scene, calibrated):
     _, ref, query = scene
     vo, st, _ = calibrated
+    pairs = vo.timing["pairs"]
     odo = vo.estimate(query, ref)
+    assert vo.timing["pairs"] == pairs  # the fixture's steps, memoised: no pair matched again
     assert isinstance(odo, Odometry) and len(odo) == len(query)
     odo.check(len(query))
     assert not odo.has_rotation[0] and not odo.has_direction[0] and st.reason[0] == R_FIRST

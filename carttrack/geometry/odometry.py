@@ -170,6 +170,7 @@ class VisualOdometry:
         self.seed = int(seed)
         self._cameras: dict[str, PinholeCamera] = {}
         self._calibrations: dict[str, OdometryCalibration] = {}
+        self._steps: dict[tuple, OdometrySteps] = {}  # per (video frames and features, reference set)
         self.timing = defaultdict(float)  # "pairs", "match_s", "geometry_s"
 
     @classmethod
@@ -343,13 +344,18 @@ class VisualOdometry:
 
     # -- the query ------------------------------------------------------------------
     def steps(self, video, reference) -> OdometrySteps:
-        """Every step of ``video`` (labels, if any, unused), with kinds and reasons."""
+        """Every step of ``video`` (labels, if any, unused), with kinds and reasons;
+        memoised per (video, reference set), so every tracker of a fold shares one."""
         camera = self.camera(reference)
         cal = self.calibration(reference, camera)
         n = len(video)
         fs = self.store.video_features(video)
         if len(fs) != n or list(fs.names) != list(video.names):
             raise ValueError(f"video {getattr(video, 'video_id', '?')}: local features do not match its frames")
+        memo = (stable_hash(list(video.names)), stable_hash(np.asarray(video.t_s, float).tolist()), id(fs),
+                int(fs.offsets[-1]), self._set_key(reference), id(cal), camera)
+        if memo in self._steps:
+            return self._steps[memo]
         pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)]) if n >= 2 else np.zeros((0, 2), int)
         matches, inliers, dt, kind, reason, dth, dirr = self._evaluate(fs, np.asarray(video.t_s, float), pairs, camera)
 
@@ -364,6 +370,7 @@ class VisualOdometry:
                             np.where(has, dth, np.nan), np.where(full, dirr, np.nan),
                             np.where(has, cal.theta(inliers), np.nan), np.where(full, cal.dir(inliers), np.nan))
         log.info("visual odometry of video %s: %s", getattr(video, "video_id", "?"), out.summary())
+        self._steps[memo] = out
         return out
 
     def estimate(self, video, reference) -> Odometry:
