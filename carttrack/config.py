@@ -243,8 +243,8 @@ class OdometrySection:
     max_turn_rate_deg_per_s: float = 90.0  # |heading change| beyond this rate times dt: implausible, the step is empty
     calibration_steps: int = 1500        # consecutive reference steps (evenly sampled) that calibrate the sigmas
     calibration_min_step_m: float = 0.1  # the direction's sigma is calibrated on steps moving at least this far
-    calibration_bins: int = 6            # inlier-count bins of the sigma fit (sigma = a * inliers^b per bin quantiles)
-    coverage: float = 0.683              # the sigmas are scaled so that |error| <= sigma on this share of the steps
+    calibration_bins: int = 6            # bins of |sin dir| (how sideways a step is) of the sigma fit, at least 30 steps each
+    coverage: float = 0.683              # the sigma of a bin is this quantile of its |error| (0.683: the one-sigma coverage of a normal)
     min_sigma_theta_deg: float = 0.05    # lower bound of the heading-change sigma
     min_sigma_dir_deg: float = 1.0       # lower bound of the direction sigma
     default_sigma_theta_deg: float = 1.0  # heading-change sigma when the reference set calibrates nothing

@@ -154,7 +154,9 @@ def main(argv=None) -> int:
                  match_ms=1000 * (vo.timing["match_s"] - before.get("match_s", 0)) / max(1, pairs),
                  geom_ms=1000 * (vo.timing["geometry_s"] - before.get("geometry_s", 0)) / max(1, pairs),
                  cam_s=cam_s, cal_s=cal_s, focal=cam.focal_px, signs=(cam.yaw_sign, cam.lateral_sign),
-                 sig=(np.degrees(cal.theta.a), cal.theta.b, np.degrees(cal.dir.a), cal.dir.b))
+                 sig=(np.degrees(cal.theta.sigma[0]), np.degrees(cal.theta.sigma[-1]),
+                      np.degrees(cal.theta_rotation.sigma[0]), np.degrees(cal.dir.sigma[0]),
+                      np.degrees(cal.dir.sigma[-1])))
         folds.append(m)
         print(f"video {q.video_id}: dtheta mean {m['th']['mean']:.3f} median {m['th']['median']:.3f} "
               f"p95 {m['th']['p95']:.3f} deg; dir median {m['dir']['median']:.2f} deg; "
@@ -202,14 +204,15 @@ def main(argv=None) -> int:
                    f"{f2(m['dir']['median'])} | {f2(m['dir']['p95'])} | {f2(m['lab_dir_deg'])} | "
                    f"{pct(m['cov_dir'][0])} | {pct(m['cov_dir'][1])} |")
     out.append("\n## Calibration per fold and time\n")
-    out.append("| held-out video | focal px | yaw / lateral sign | sigma_theta = a·n^b (a °, b) | sigma_dir (a °, b) | "
+    out.append("| held-out video | focal px | yaw / lateral sign | sigma_theta full, ahead → sideways ° | "
+               "sigma_theta rotation-only ° | sigma_dir ahead → sideways ° | "
                "camera calib s | sigma calib s | ms per step (wall) | CPU ms per step | of it match ms | geometry ms | "
                "labelled steps beyond the turn gate % |")
-    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for m in folds:
         s = m["sig"]
         out.append(f"| {m['video']} | {m['focal']:.1f} | {m['signs'][0]:+d} / {m['signs'][1]:+d} | "
-                   f"{s[0]:.3g}, {s[1]:.2f} | {s[2]:.3g}, {s[3]:.2f} | {m['cam_s']:.1f} | {m['cal_s']:.1f} | "
+                   f"{s[0]:.3g} → {s[1]:.3g} | {s[2]:.3g} | {s[3]:.3g} → {s[4]:.3g} | {m['cam_s']:.1f} | {m['cal_s']:.1f} | "
                    f"{m['ms_per_step']:.2f} | {m['cpu_ms_per_step']:.2f} | {m['match_ms']:.2f} | {m['geom_ms']:.2f} | {pct(m['lab_rate_over'])} |")
     ms = np.mean([m["ms_per_step"] for m in folds])
     cms = np.mean([m["cpu_ms_per_step"] for m in folds])

@@ -186,7 +186,7 @@ def test_deterministic_and_calibration_cached(scene, calibrated):
     assert files  # one per config calibrated so far (other tests may add theirs)
     for f in files:
         d = json.loads(f.read_text())
-        assert d["info"]["videos"] == [1, 2] and d["theta"]["a"] > 0
+        assert d["info"]["videos"] == [1, 2] and min(d["theta"]["sigma"]) > 0
     again = VisualOdometry(small_config(), cache).steps(query, ref)  # camera and sigmas read back from the cache
     fresh = VisualOdometry(small_config(), None).steps(query, ref)   # computed again from nothing
     for other in (again, fresh):
@@ -200,15 +200,19 @@ def test_deterministic_and_calibration_cached(scene, calibrated):
 
 def test_sigma_fit_has_normal_coverage():
     rng = np.random.default_rng(0)
-    n = rng.integers(20, 300, 4000)
-    true = 0.05 / np.sqrt(n)
+    c = rng.random(6000)                      # how sideways a step is
+    true = 0.002 * (1.0 + 6.0 * c)            # errors grow with it
     err = np.abs(rng.normal(0, true))
-    m = fit_sigma(err, n, bins=6, coverage=0.683, floor=1e-6, default=1.0)
-    assert -0.7 < m.b < -0.3
-    z = err / m(n)
+    m = fit_sigma(err, c, bins=6, coverage=0.683, floor=1e-6, default=1.0)
+    assert np.all(np.diff(m.sigma) >= 0) and m.sigma[-1] > 3 * m.sigma[0]
+    z = err / m(c)
     assert abs((z <= 1).mean() - 0.683) < 0.02 and abs((z <= 1.96).mean() - 0.95) < 0.02
-    few = fit_sigma(err[:5], n[:5], bins=6, coverage=0.683, floor=1e-6, default=0.3)
-    assert few.a == 0.3 and few.b == 0.0
+    for part in (c < 0.3, c > 0.7):           # the coverage holds along the covariate, not only pooled
+        assert abs((z[part] <= 1).mean() - 0.683) < 0.04
+    flat = fit_sigma(err, np.zeros_like(c), bins=6, coverage=0.683, floor=1e-6, default=1.0)
+    assert len(flat.sigma) == 1
+    few = fit_sigma(err[:5], c[:5], bins=6, coverage=0.683, floor=1e-6, default=0.3)
+    assert few.sigma == (0.3,)
 
 
 def test_odometry_config_file_mirrors_defaults_and_is_strict(tmp_path):

@@ -24,12 +24,16 @@ Each step is one of (``StepKind``):
   turn (``|dtheta| > max_turn_rate_deg_per_s * dt``). Step 0 is always empty.
 
 The standard deviations are calibrated on the labelled reference videos (never on the
-query): on ``calibration_steps`` consecutive reference steps the absolute errors against
-the labelled heading change (and direction of the displacement, on steps moving at
-least ``calibration_min_step_m``) are binned by inlier count; a power law
-``sigma = a * inliers^b`` (b <= 0) is fitted to the per-bin ``coverage`` quantiles,
-then scaled so that ``|error| <= sigma`` holds on ``coverage`` of the steps (68.3 %:
-the one-sigma coverage of a normal). The calibration is cached under
+query). On EgoCart the error of a full step does not depend on its inlier count but
+grows with how sideways the measured direction is (``|sin dir_rad|``): a turn seen with
+little parallax trades rotation for sideways translation (the rotation-translation
+ambiguity of a narrow camera), overestimating the turn while the direction swings
+sideways. So, on ``calibration_steps`` consecutive reference steps, the absolute errors
+against the labelled heading change (and direction of the displacement, on steps moving
+at least ``calibration_min_step_m``) are binned by ``|sin dir_rad|``; the sigma is the
+per-bin ``coverage`` quantile (68.3 %: ``|error| <= sigma`` as often as for a normal),
+non-decreasing, interpolated between the bins (:class:`SigmaModel`). Rotation-only steps
+get one sigma of their own. The calibration is cached under
 ``CACHE/odometry`` (JSON, content-keyed by the features' parameters, the config, the
 camera and the reference set; written atomically).
 
@@ -68,63 +72,77 @@ R_FULL, R_STATIC, R_NO_PARALLAX, R_FIRST, R_GAP, R_FEW_MATCHES, R_FEW_INLIERS, R
 REASONS = {R_FULL: "full", R_STATIC: "standing", R_NO_PARALLAX: "no parallax", R_FIRST: "first frame",
            R_GAP: "time gap", R_FEW_MATCHES: "too few matches", R_FEW_INLIERS: "too few inliers",
            R_RANSAC: "RANSAC failed", R_TURN: "implausible turn"}
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2
 MIN_CALIBRATION_SAMPLES = 20
 
 
 @dataclass(frozen=True)
 class SigmaModel:
-    """``sigma = max(floor, a * inliers ** b)`` (radians)."""
+    """A sigma (radians) as a function of a covariate: piecewise linear through the
+    knots ``(x, sigma)``, constant beyond them, at least ``floor``."""
 
-    a: float
-    b: float
+    x: tuple
+    sigma: tuple
     floor: float
     samples: int = 0
 
-    def __call__(self, inliers) -> np.ndarray:
-        n = np.maximum(np.asarray(inliers, float), 1.0)
-        return np.maximum(self.floor, self.a * n ** self.b)
+    def __post_init__(self):
+        object.__setattr__(self, "x", tuple(float(v) for v in self.x))
+        object.__setattr__(self, "sigma", tuple(float(v) for v in self.sigma))
+        if not self.x or len(self.x) != len(self.sigma) or any(np.diff(self.x) < 0):
+            raise ValueError("SigmaModel needs as many sigmas as knots, knots non-decreasing")
+
+    def __call__(self, covariate) -> np.ndarray:
+        c = np.nan_to_num(np.asarray(covariate, float), nan=0.0)
+        return np.maximum(self.floor, np.interp(c, self.x, self.sigma))
 
 
-def fit_sigma(abs_err: np.ndarray, inliers: np.ndarray, bins: int, coverage: float, floor: float,
+def fit_sigma(abs_err: np.ndarray, covariate: np.ndarray, bins: int, coverage: float, floor: float,
               default: float) -> SigmaModel:
-    """A power law in the inlier count through the per-bin ``coverage`` quantiles of
-    ``abs_err`` (robust to the tail), scaled so that ``abs_err <= sigma`` on ``coverage``
-    of the samples. ``default`` (constant) with fewer than ``MIN_CALIBRATION_SAMPLES``."""
+    """Sigma per bin of ``covariate`` (equal counts, at least 30 a bin): the ``coverage``
+    quantile of ``abs_err`` in the bin (robust: the tail does not move it), made
+    non-decreasing in the covariate. A constant ``default`` with fewer than
+    ``MIN_CALIBRATION_SAMPLES`` samples."""
     e = np.asarray(abs_err, float)
-    n = np.maximum(np.asarray(inliers, float), 1.0)
-    ok = np.isfinite(e) & np.isfinite(n)
-    e, n = e[ok], n[ok]
+    c = np.asarray(covariate, float)
+    ok = np.isfinite(e) & np.isfinite(c)
+    e, c = e[ok], c[ok]
     if len(e) < MIN_CALIBRATION_SAMPLES:
-        return SigmaModel(float(max(default, floor)), 0.0, float(floor), int(len(e)))
-    b = 0.0
-    nb = int(min(bins, len(e) // 10))
-    if nb >= 2:
-        order = np.argsort(n, kind="stable")
-        groups = [g for g in np.array_split(order, nb) if len(g)]
-        x = np.log([np.median(n[g]) for g in groups])
-        y = np.log([max(np.quantile(e[g], coverage), 1e-9) for g in groups])
-        if np.ptp(x) > 1e-6:
-            b = float(np.clip(np.polyfit(x, y, 1, w=np.sqrt([len(g) for g in groups]))[0], -2.0, 0.0))
-    shape = n ** b
-    a = float(np.quantile(e / shape, coverage))
-    a = max(a, 1e-9)
-    return SigmaModel(a, b, float(floor), int(len(e)))
+        return SigmaModel((0.0,), (float(max(default, floor)),), float(floor), int(len(e)))
+    nb = int(max(1, min(bins, len(e) // 30)))
+    if np.ptp(c) <= 1e-12:
+        nb = 1
+    order = np.argsort(c, kind="stable")
+    groups = [g for g in np.array_split(order, nb) if len(g)]
+    x = np.array([np.median(c[g]) for g in groups])
+    q = np.maximum.accumulate([max(float(np.quantile(e[g], coverage)), floor, 1e-9) for g in groups])
+    x = np.maximum.accumulate(x)
+    return SigmaModel(tuple(x), tuple(q), float(floor), int(len(e)))
 
 
 @dataclass(frozen=True)
 class OdometryCalibration:
+    """``theta``: heading-change sigma of a full step vs ``|sin dir|``; ``theta_rotation``:
+    of a rotation-only step (constant); ``dir``: direction sigma vs ``|sin dir|``."""
+
     theta: SigmaModel
+    theta_rotation: SigmaModel
     dir: SigmaModel
     info: dict
 
     def to_json(self) -> str:
-        return json.dumps({"theta": asdict(self.theta), "dir": asdict(self.dir), "info": self.info}, indent=1)
+        return json.dumps({"theta": asdict(self.theta), "theta_rotation": asdict(self.theta_rotation),
+                           "dir": asdict(self.dir), "info": self.info}, indent=1)
 
     @classmethod
     def from_json(cls, text: str) -> "OdometryCalibration":
         d = json.loads(text)
-        return cls(SigmaModel(**d["theta"]), SigmaModel(**d["dir"]), d["info"])
+        return cls(SigmaModel(**d["theta"]), SigmaModel(**d["theta_rotation"]), SigmaModel(**d["dir"]), d["info"])
+
+
+def sideways(dir_rad) -> np.ndarray:
+    """The covariate of the sigmas: ``|sin dir|`` (0 straight ahead or back, 1 sideways)."""
+    return np.abs(np.sin(np.asarray(dir_rad, float)))
 
 
 @dataclass(frozen=True)
@@ -304,39 +322,45 @@ class VisualOdometry:
             cand += [(vi, int(x)) for x in a[ok]]
         if len(cand) > o.calibration_steps:
             cand = [cand[i] for i in np.unique(np.linspace(0, len(cand) - 1, o.calibration_steps).astype(int))]
-        th_err, th_inl, dir_err, dir_inl = [], [], [], []
+        th_err, th_cov, rot_err, dir_err, dir_cov = [], [], [], [], []
         by_video: dict[int, list[int]] = defaultdict(list)
         for vi, a in cand:
             by_video[vi].append(a)
         for vi, starts in by_video.items():
             v = reference[vi]
             pairs = np.column_stack([starts, np.asarray(starts) + 1])
-            _, inl, _, kind, _, dth, dirr = self._evaluate(sets[vi], v.t_s, pairs, camera)
+            _, _, _, kind, _, dth, dirr = self._evaluate(sets[vi], v.t_s, pairs, camera)
             lab_dth = wrap_rad(v.heading_rad[pairs[:, 1]] - v.heading_rad[pairs[:, 0]])
             dp = v.pos_m[pairs[:, 1]] - v.pos_m[pairs[:, 0]]
             h0 = v.heading_rad[pairs[:, 0]]
             fwd = np.cos(h0) * dp[:, 0] + np.sin(h0) * dp[:, 1]
             left = -np.sin(h0) * dp[:, 0] + np.cos(h0) * dp[:, 1]
             lab_dir = np.arctan2(left, fwd)
-            has = kind != EMPTY
-            th_err += np.abs(wrap_rad(dth[has] - lab_dth[has])).tolist()
-            th_inl += inl[has].tolist()
-            full = (kind == FULL) & (np.hypot(fwd, left) >= o.calibration_min_step_m)
-            dir_err += np.abs(wrap_rad(dirr[full] - lab_dir[full])).tolist()
-            dir_inl += inl[full].tolist()
-        theta = fit_sigma(np.array(th_err), np.array(th_inl), o.calibration_bins, o.coverage,
-                          np.radians(o.min_sigma_theta_deg), np.radians(o.default_sigma_theta_deg))
-        dirm = fit_sigma(np.array(dir_err), np.array(dir_inl), o.calibration_bins, o.coverage,
+            f = kind == FULL
+            r = kind == ROTATION
+            th_err += np.abs(wrap_rad(dth[f] - lab_dth[f])).tolist()
+            th_cov += sideways(dirr[f]).tolist()
+            rot_err += np.abs(wrap_rad(dth[r] - lab_dth[r])).tolist()
+            mv = f & (np.hypot(fwd, left) >= o.calibration_min_step_m)
+            dir_err += np.abs(wrap_rad(dirr[mv] - lab_dir[mv])).tolist()
+            dir_cov += sideways(dirr[mv]).tolist()
+        fl_th, df_th = np.radians(o.min_sigma_theta_deg), np.radians(o.default_sigma_theta_deg)
+        theta = fit_sigma(np.array(th_err), np.array(th_cov), o.calibration_bins, o.coverage, fl_th, df_th)
+        theta_rot = fit_sigma(np.array(rot_err), np.zeros(len(rot_err)), 1, o.coverage, fl_th, df_th)
+        dirm = fit_sigma(np.array(dir_err), np.array(dir_cov), o.calibration_bins, o.coverage,
                          np.radians(o.min_sigma_dir_deg), np.radians(o.default_sigma_dir_deg))
+        th_err = th_err + rot_err
         info = {"videos": [int(v.video_id) for v in reference], "steps": len(cand), "theta_samples": len(th_err),
-                "dir_samples": len(dir_err),
+                "rotation_samples": len(rot_err), "dir_samples": len(dir_err),
                 "theta_median_abs_err_deg": float(np.degrees(np.median(th_err))) if th_err else None,
                 "dir_median_abs_err_deg": float(np.degrees(np.median(dir_err))) if dir_err else None,
                 "camera_focal_px": float(camera.focal_px), "yaw_sign": int(camera.yaw_sign),
                 "lateral_sign": int(camera.lateral_sign)}
-        cal = OdometryCalibration(theta, dirm, info)
-        log.info("odometry sigmas calibrated on videos %s (%d steps): theta %.3g * n^%.2f deg, dir %.3g * n^%.2f deg",
-                 info["videos"], len(cand), np.degrees(theta.a), theta.b, np.degrees(dirm.a), dirm.b)
+        cal = OdometryCalibration(theta, theta_rot, dirm, info)
+        log.info("odometry sigmas calibrated on videos %s (%d steps): theta %.3g-%.3g deg (full), %.3g deg "
+                 "(rotation-only), dir %.3g-%.3g deg", info["videos"], len(cand), np.degrees(theta.sigma[0]),
+                 np.degrees(theta.sigma[-1]), np.degrees(theta_rot.sigma[0]), np.degrees(dirm.sigma[0]),
+                 np.degrees(dirm.sigma[-1]))
         if path is not None:
             atomic_write_text(path, cal.to_json())
         self._calibrations[key] = cal
@@ -368,7 +392,8 @@ class VisualOdometry:
         full = kind == FULL
         out = OdometrySteps(kind, reason, matches, inliers, dt,
                             np.where(has, dth, np.nan), np.where(full, dirr, np.nan),
-                            np.where(has, cal.theta(inliers), np.nan), np.where(full, cal.dir(inliers), np.nan))
+                            np.where(full, cal.theta(sideways(dirr)), np.where(has, cal.theta_rotation(0.0), np.nan)),
+                            np.where(full, cal.dir(sideways(dirr)), np.nan))
         log.info("visual odometry of video %s: %s", getattr(video, "video_id", "?"), out.summary())
         self._steps[memo] = out
         return out
