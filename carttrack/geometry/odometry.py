@@ -63,7 +63,6 @@ from .verification import (FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, 
                            root_sift, two_view)
 
 log = logging.getLogger(__name__)
-log.addHandler(logging.NullHandler())
 
 EMPTY, ROTATION, FULL = 0, 1, 2
 KIND_NAMES = {EMPTY: "empty", ROTATION: "rotation-only", FULL: "full"}
