@@ -292,13 +292,37 @@ def _read_input(path, what: str = "file") -> bytes:
         raise DataError(path, f"cannot read {what}: {e.strerror or e}") from None
 
 
+_FILE_DIGESTS: dict[str, tuple[tuple, bytes]] = {}  # path -> (its stat signature, sha256 of its bytes)
+
+
+def file_digest(path) -> bytes:
+    """sha256 of a file's bytes, memoised in this process per path while the file's
+    size, mtime_ns, ctime_ns, inode and device stay the same (a rewrite, a replace or a
+    touch changes one of them: the file is hashed again)."""
+    key = os.fspath(path)
+    try:
+        st = os.stat(key)
+    except FileNotFoundError:
+        raise DataError(path, "file is missing") from None
+    except OSError as e:
+        raise DataError(path, f"cannot read file: {e.strerror or e}") from None
+    sig = (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
+    hit = _FILE_DIGESTS.get(key)
+    if hit is not None and hit[0] == sig:
+        return hit[1]
+    digest = hashlib.sha256(_read_input(path)).digest()
+    _FILE_DIGESTS[key] = (sig, digest)
+    return digest
+
+
 def hash_files(paths, names=None) -> str:
-    """sha256 over the names and contents of files, in the given order."""
+    """sha256 over the names and contents of files, in the given order (each file's
+    digest memoised by :func:`file_digest`)."""
     h = hashlib.sha256()
     for i, p in enumerate(paths):
         h.update((names[i] if names is not None else Path(p).name).encode())
         h.update(b"\0")
-        h.update(hashlib.sha256(_read_input(p)).digest())
+        h.update(file_digest(p))
     return h.hexdigest()[:16]
 
 

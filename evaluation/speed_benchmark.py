@@ -14,6 +14,8 @@ Sections (``--sections``, any subset, in this order):
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
   default compact index), calibration pairs, tracker, writing. More stages: add a
   function to :data:`STAGES` with :func:`stage`.
+* ``geometry``: SIFT per image, verification of K candidates per frame and visual odometry per
+  frame pair, each with one BLAS thread (default) and threaded BLAS, interleaved rounds.
 * ``run``: end to end ``carttrack run VIDEO`` (default 4: the video whose features are
   *not* cached, against cached reference features) under ``/usr/bin/time -v``: frames/s
   and peak memory.
@@ -30,6 +32,7 @@ usage: python evaluation/speed_benchmark.py [--data ../shared/egocart] [--sectio
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import re
@@ -55,13 +58,13 @@ from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  
 from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
 from carttrack.pose import position_error_m  # noqa: E402
 
-SECTIONS = ("index", "index-tracker", "layout", "stages", "run", "first")
+SECTIONS = ("index", "index-tracker", "layout", "stages", "geometry", "run", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
           "layout": "CNN thread and batch layout",
-          "stages": "Time per stage", "run": "End to end: a new video against cached references",
+          "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
 
@@ -335,6 +338,114 @@ def stages_section(ds, cache: Path, video_id: int, n_frames: int, k: int, tracke
     return "\n".join(out) + "\n"
 
 
+# ---------------------------------------------------------------------------- geometry
+
+def _median_rounds(fns: dict, rounds: int) -> tuple[dict, dict]:
+    """Wall and CPU (this process, all threads) seconds of each ``fns[label]()`` in
+    ``rounds`` interleaved rounds: two dicts label -> list."""
+    wall = {label: [] for label in fns}
+    cpu = {label: [] for label in fns}
+    for _ in range(rounds):
+        for label, fn in fns.items():
+            c0 = time.process_time()
+            wall[label].append(_timed(fn)[0])
+            cpu[label].append(time.process_time() - c0)
+    return wall, cpu
+
+
+def geometry_section(ds, cache: Path, video_id: int, n_frames: int, k: int, rounds: int = 3) -> str:
+    """Per frame: SIFT extraction, verification of K candidates (fresh: no memo, no
+    disk cache) and visual odometry of consecutive frames, each with numpy's BLAS limited
+    to one thread (the default) and threaded (the previous behaviour), in interleaved
+    rounds on the same frames; local features of the references from the cache."""
+    import contextlib
+
+    import carttrack.geometry.odometry as odo_mod
+    import carttrack.geometry.verification as ver_mod
+    from threadpoolctl import threadpool_info
+
+    from carttrack.geometry.local_features import LocalFeatureSet, SiftExtractor
+    from carttrack.geometry.odometry import VisualOdometry
+    from carttrack.geometry.service import GeometricVerification
+    from carttrack.geometry.verification import Verifier
+    from carttrack.localizers.registry import make_localizer
+    from carttrack.measurement import Measurements
+    video, refs = ds.video(video_id), reference_for(ds, video_id)
+    n = min(n_frames, len(video))
+    geo = GeometricVerification(cache_dir=cache)
+    m = make_localizer("cnn", cache, k=k).fit(refs).localize(video)
+    meas = Measurements(m.names[:n], m.t_s[:n], m.pos_m[:n], m.heading_rad[:n], m.score[:n], m.valid[:n], None,
+                        m.ref_index[:n], m.source)
+    cam = geo.camera(refs)
+    qf = geo.store.video_features(video)
+    q = LocalFeatureSet(qf.names[:n], qf.offsets[:n + 1], qf.keypoints_px, qf.descriptors)
+    rf = geo.store.videos_features(refs)
+    ex = SiftExtractor(geo.cfg.local_features)
+    paths, names = video.image_paths[:n], video.names[:n]
+    ex.extract(paths[:5], names[:5])  # warm up
+    t_sift = _timed(ex.extract, paths, names)[0] / n
+    vo = VisualOdometry(cache_dir=cache)
+    vcam = vo.camera(refs)
+    pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)])
+    timing = {}
+
+    def verify():
+        ver = Verifier(geo.cfg.verify, cam, None, geo.store.extractor.params)
+        ver.verify(meas, q, rf)
+        if ver_mod.one_blas_thread is not contextlib.nullcontext:  # the default's split
+            timing.update({key: ver.timing[key] / n for key in ("pairs", "match_s", "geometry_s")})
+
+    def odometry():
+        vo.raw_steps(q, video.t_s[:n], pairs, vcam)
+
+    def unlimited(fn):
+        def run():
+            with contextlib.ExitStack() as st:
+                for mod in (ver_mod, odo_mod):
+                    st.enter_context(_patched(mod, "one_blas_thread", contextlib.nullcontext))
+                fn()
+        return run
+
+    res, cpu = _median_rounds({"verify-1": verify, "verify-T": unlimited(verify), "odo-1": odometry,
+                               "odo-T": unlimited(odometry)}, rounds)
+    blas = max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=0)
+    ms = {label: 1e3 * float(np.median(v)) / n for label, v in res.items()}
+    ms_pair = {label: v * n / (n - 1) for label, v in ms.items() if label.startswith("odo")}
+    cpu_ms = {label: 1e3 * float(np.median(v)) / (n if label.startswith("verify") else n - 1)
+              for label, v in cpu.items()}
+    rows = [f"Query video {video_id}, first {n} frames, against videos {','.join(str(r.video_id) for r in refs)} "
+            f"(their local features cached). Median of {rounds} interleaved rounds; BLAS threaded = "
+            f"{blas} threads (numpy's default here). Verification: fresh verifier (no memo, no disk cache), "
+            f"{timing['pairs']:.1f} pairs per frame. Odometry: `VisualOdometry.raw_steps` of the {n - 1} "
+            "consecutive pairs (matching + essential matrix; local features in memory).\n",
+            "CPU: this process's CPU time (all its threads) per frame, what an idle core would take.\n",
+            "| stage | wall ms, one BLAS thread (default) | wall ms, BLAS threaded (before) | wall ratio | "
+            "CPU ms, one thread | CPU ms, threaded | target (wall) |", "|---|---|---|---|---|---|---|",
+            f"| local features (SIFT, {geo.cfg.local_features.max_keypoints} keypoints; decode + detect + "
+            f"describe), per image | {1e3 * t_sift:.1f} | | | | | extracted once per frame, cached |",
+            f"| verification of K = {min(geo.cfg.verify.top_k, k)} candidates, per frame | {ms['verify-1']:.1f} | "
+            f"{ms['verify-T']:.1f} | {ms['verify-T'] / ms['verify-1']:.1f}x | {cpu_ms['verify-1']:.1f} | "
+            f"{cpu_ms['verify-T']:.1f} | <= 25 ms: {'ok' if ms['verify-1'] <= 25 else 'MISSED'} |",
+            f"| visual odometry, per frame pair | {ms_pair['odo-1']:.1f} | {ms_pair['odo-T']:.1f} | "
+            f"{ms_pair['odo-T'] / ms_pair['odo-1']:.1f}x | {cpu_ms['odo-1']:.1f} | {cpu_ms['odo-T']:.1f} | "
+            f"<= 15 ms: {'ok' if ms_pair['odo-1'] <= 15 else 'MISSED'} |",
+            "", f"Verification split (last round, one thread): matching {1e3 * timing['match_s']:.1f} ms/frame, "
+            f"essential matrix + pose {1e3 * timing['geometry_s']:.1f} ms/frame.",
+            "", "Wall seconds per round: " + "; ".join(f"{label} " + ", ".join(f"{x:.2f}" for x in v)
+                                                       for label, v in res.items())]
+    return "\n".join(rows) + "\n"
+
+
+@contextlib.contextmanager
+def _patched(mod, name, value):
+    old = getattr(mod, name)
+    setattr(mod, name, value)
+    try:
+        yield
+    finally:
+        setattr(mod, name, old)
+
+
 # ---------------------------------------------------------------------------- end to end
 
 def timed_run(args_list: list[str], cache: Path) -> dict:
@@ -430,6 +541,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tracker", default="smoother")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--frames", type=int, default=512, help="frames for the decode and CNN stages")
+    ap.add_argument("--geometry-frames", type=int, default=150, help="frames for the geometry section")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the geometry section")
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
     ap.add_argument("--tracker-variants", default=f"exact,{DEFAULT_INDEX},pca512-f16",
                     help="index variants of index-tracker")
@@ -446,6 +559,8 @@ def main(argv=None) -> int:
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 128)
+        elif s == "geometry":
+            body = geometry_section(ds, cache, args.video, args.geometry_frames, args.k, args.rounds)
         elif s == "stages":
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:

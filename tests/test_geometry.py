@@ -336,3 +336,46 @@ def test_cli_evaluate_compare_verify(tmp_path, tiny_dataset, capsys):
     assert "| cnn+verify |" in out and "| cnn |" in out
     assert main([*common, "--compare-verify", "--no-verify"]) == 2
     assert "exclude each other" in capsys.readouterr().err
+
+
+def test_matching_runs_on_one_blas_thread_with_identical_results(monkeypatch):
+    """Verification and camera calibration limit BLAS to one thread while matching (the
+    products lose up to 30x to threads on busy cores); results equal to unlimited BLAS."""
+    import contextlib
+
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import carttrack.geometry.calibrate as calibrate_mod
+    import carttrack.geometry.verification as ver_mod
+    cam = PinholeCamera(focal_px=TRUE_F)
+    pts, desc = world_points()
+    ref, rfs = synthetic_video(0, cam, pts, desc, n=30)
+    q, qfs = synthetic_video(2, cam, pts, desc, n=12, seed=5)
+    meas = _retrieval_measurements(q, ref, ref.pos_m, ref.heading_rad)
+    vids, sets = [], {}
+    for vid in (0, 1):
+        v, fs = synthetic_video(vid, cam, pts, desc)
+        vids.append(v)
+        sets[vid] = fs
+    cam_cfg = CameraSection(calibration_pairs=30, focal_px=120.0)
+    seen = []
+    real_ratio = ver_mod.ratio_matches
+
+    def spy(sim, ratio):
+        seen.append(max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        return real_ratio(sim, ratio)
+
+    monkeypatch.setattr(ver_mod, "ratio_matches", spy)
+    monkeypatch.setattr(calibrate_mod, "ratio_matches", spy)
+    with threadpool_limits(limits=2, user_api="blas"):
+        limited = Verifier(VerifySection(), cam).pair_table(meas, qfs, rfs)
+        cam_limited = calibrate_camera(vids, FakeStore(sets), cam_cfg, VerifySection())
+        assert seen and set(seen) == {1}
+        monkeypatch.setattr(ver_mod, "one_blas_thread", contextlib.nullcontext)
+        monkeypatch.setattr(calibrate_mod, "one_blas_thread", contextlib.nullcontext)
+        free = Verifier(VerifySection(), cam).pair_table(meas, qfs, rfs)
+        cam_free = calibrate_camera(vids, FakeStore(sets), cam_cfg, VerifySection())
+    for f in PairTable.FIELDS:
+        assert np.array_equal(getattr(limited, f), getattr(free, f)), f
+    assert (cam_limited.focal_px, cam_limited.yaw_sign, cam_limited.lateral_sign) == \
+        (cam_free.focal_px, cam_free.yaw_sign, cam_free.lateral_sign)

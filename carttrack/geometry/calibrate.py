@@ -31,7 +31,7 @@ from ..cache import atomic_write_text, stable_hash
 from ..config import CameraSection, VerifySection
 from .camera import PinholeCamera
 from .local_features import LocalFeatureStore
-from .verification import ratio_matches, root_sift, two_view
+from .verification import one_blas_thread, ratio_matches, root_sift, two_view
 
 log = logging.getLogger(__name__)
 
@@ -92,16 +92,17 @@ def calibrate_camera(videos, store: LocalFeatureStore, cam_cfg: CameraSection, v
                 log.warning("unreadable camera calibration %s: recomputing", path)
     pairs = sample_pairs(videos, cam_cfg.calibration_pairs, seed)
     matched = []
-    for vi, a, b in pairs:
-        ka, da = sets[vi].get(a)
-        kb, db = sets[vi].get(b)
-        if len(ka) < ver_cfg.min_matches or len(kb) < ver_cfg.min_matches:
-            continue
-        iq, ir = ratio_matches(root_sift(db) @ root_sift(da).T, ver_cfg.ratio)
-        if len(iq) >= ver_cfg.min_matches:
-            v = videos[vi]
-            matched.append((ka[ir], kb[iq], float(wrap_rad(v.heading_rad[b] - v.heading_rad[a])),
-                            v.pos_m[b] - v.pos_m[a], float(v.heading_rad[a])))
+    with one_blas_thread():
+        for vi, a, b in pairs:
+            ka, da = sets[vi].get(a)
+            kb, db = sets[vi].get(b)
+            if len(ka) < ver_cfg.min_matches or len(kb) < ver_cfg.min_matches:
+                continue
+            iq, ir = ratio_matches(root_sift(db) @ root_sift(da).T, ver_cfg.ratio)
+            if len(iq) >= ver_cfg.min_matches:
+                v = videos[vi]
+                matched.append((ka[ir], kb[iq], float(wrap_rad(v.heading_rad[b] - v.heading_rad[a])),
+                                v.pos_m[b] - v.pos_m[a], float(v.heading_rad[a])))
     if len(matched) < MIN_PAIRS:
         return base.with_(info={"calibrated": False, "reason": f"only {len(matched)} matched calibration pairs"})
 

@@ -50,7 +50,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from ..angles import wrap_rad
 from ..cache import atomic_write_text, stable_hash
@@ -59,7 +58,8 @@ from ..odometry import Odometry
 from .calibrate import calibrate_camera
 from .camera import PinholeCamera
 from .local_features import LocalFeatureSet, LocalFeatureStore, SiftExtractor
-from .verification import (FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, YAW_TOO_LARGE, ratio_matches,
+from .verification import (FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, YAW_TOO_LARGE, one_blas_thread,
+                           ratio_matches,
                            root_sift, two_view)
 
 log = logging.getLogger(__name__)
@@ -233,7 +233,7 @@ class VisualOdometry:
         bear = np.zeros(m)
         rs: dict[int, np.ndarray] = {}  # RootSIFT of the frames of the current pair
         # one BLAS thread: a 300 x 300 product gains nothing from threads and loses up to 30x on busy cores
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             for j, (a, b) in enumerate(pairs.tolist()):
                 ka, da = fs.get(a)
                 kb, db = fs.get(b)

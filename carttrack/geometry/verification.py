@@ -38,6 +38,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..angles import circular_mean_rad, wrap_rad
 from ..cache import atomic_save_npz, load_npz, stable_hash
@@ -70,6 +71,14 @@ class PairGeometry:
     @classmethod
     def failed(cls, matches: int, status: int) -> "PairGeometry":
         return cls(int(matches), 0, 0.0, 0.0, False, False, status)
+
+
+def one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread. The descriptor products of
+    matching (a few hundred rows each) gain nothing from BLAS threads and lose up to 30x
+    when the cores are busy (threads spin and wait on each other). Results are the same
+    (tests/test_geometry.py checks it)."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def root_sift(desc: np.ndarray) -> np.ndarray:
@@ -302,6 +311,15 @@ class Verifier:
                 except (OSError, ValueError, KeyError):
                     log.warning("unreadable verification cache %s: recomputing", path)
         tab = PairTable.empty(len(meas), k)
+        with one_blas_thread():
+            self._fill(tab, meas, query, refs, cand, k)
+        if path is not None:
+            atomic_save_npz(path, **{f: getattr(tab, f) for f in PairTable.FIELDS})
+        return tab
+
+    def _fill(self, tab: PairTable, meas: Measurements, query: LocalFeatureSet,
+              refs: LocalFeatureSet | LocalFeatureSets, cand: np.ndarray, k: int) -> None:
+        """The pair results of every frame's first ``k`` candidates into ``tab``."""
         cfg = self.cfg
         for i in range(len(meas)):
             kq, dq_raw = query.get(i)
@@ -348,9 +366,6 @@ class Verifier:
                 tab.set(i, j, g)
                 n_ver += bool(verified_mask(g, cfg))
             self.timing["frames"] += 1
-        if path is not None:
-            atomic_save_npz(path, **{f: getattr(tab, f) for f in PairTable.FIELDS})
-        return tab
 
     def verify(self, meas: Measurements, query: LocalFeatureSet,
                refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
