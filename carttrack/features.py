@@ -218,3 +218,50 @@ class FeatureStore:
 
     def video_features(self, video) -> np.ndarray:
         return self.features(video.image_paths, video.names)
+
+    def mapped_features(self, image_paths: Sequence[Path], names: Sequence[str]) -> np.ndarray:
+        """The same descriptors as :meth:`features`, memory-mapped read-only from their
+        cache entry (pages are read on access and stay reclaimable page cache, not
+        process memory); the in-memory array when there is no cache or the entry cannot
+        be mapped. The entry is made (and its checksum checked) by :meth:`features` first."""
+        feats = self.features(image_paths, names)
+        if self.cache_dir is None:
+            return feats
+        path = self.folder() / f"{hash_files(image_paths, list(names))}.npz"
+        try:
+            mapped = npz_member_memmap(path, "features")
+        except (OSError, ValueError, KeyError) as e:
+            warn_once(f"map:{path}", "cache entry %s cannot be memory-mapped (%s): kept in memory", path, e)
+            return feats
+        if mapped.shape != feats.shape or mapped.dtype != feats.dtype or not np.array_equal(mapped[:1], feats[:1]):
+            warn_once(f"map:{path}", "cache entry %s changed while being mapped: kept in memory", path)
+            return feats
+        return mapped
+
+    def mapped_video_features(self, video) -> np.ndarray:
+        return self.mapped_features(video.image_paths, video.names)
+
+
+def npz_member_memmap(path: Path, key: str) -> np.ndarray:
+    """A read-only ``np.memmap`` of array ``key`` of an uncompressed ``.npz`` (what
+    ``np.savez`` writes); ``ValueError`` when the member is compressed or not C-ordered."""
+    import zipfile
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(f"{key}.npy")
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise ValueError(f"member {key} is compressed")
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)
+        if local[:4] != b"PK\x03\x04":
+            raise ValueError("bad local file header")
+        name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+            np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(f)
+        if fortran or dtype.hasobject:
+            raise ValueError(f"member {key} is not a plain C-ordered array")
+        offset = f.tell()
+    return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=tuple(shape))

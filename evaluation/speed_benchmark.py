@@ -9,6 +9,9 @@ Sections (``--sections``, any subset, in this order):
   leave-one-video-out over the labelled videos (cnn, no tracker): per-frame position
   error pooled and per video, bytes, fit and search time.
 * ``index-tracker``: exact vs the default index with the tracker on top (same protocol).
+* ``rescore``: 1-NN and the 4 m temporal constraint (leave-one-video-out) with the exact
+  index, the default compact index, and the compact index re-scored exactly from the
+  memory-mapped feature cache; error, time and memory.
 * ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
 * ``stages``: each stage's time per frame on the same frames of the query video, in one
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
@@ -58,11 +61,12 @@ from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  
 from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
 from carttrack.pose import position_error_m  # noqa: E402
 
-SECTIONS = ("index", "index-tracker", "layout", "stages", "geometry", "run", "first")
+SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
+          "rescore": "Compact index with exact re-scoring: 1-NN and the 4 m temporal constraint",
           "layout": "CNN thread and batch layout",
           "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
@@ -338,6 +342,77 @@ def stages_section(ds, cache: Path, video_id: int, n_frames: int, k: int, tracke
     return "\n".join(out) + "\n"
 
 
+# ---------------------------------------------------------------------------- rescoring
+
+def _rss_kb() -> dict:
+    """RssAnon / RssFile of this process (kB), from /proc/self/status."""
+    out = {}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(("RssAnon:", "RssFile:")):
+                out[line.split(":")[0]] = int(line.split()[1])
+    except OSError:
+        pass
+    return out
+
+
+def rescore_section(ds, cache: Path, k: int, rescores=(50,)) -> str:
+    """1-NN and the 4 m temporal constraint, leave-one-video-out, with the exact index,
+    the default compact index as it is, and the compact index whose best candidates are
+    re-scored exactly from the memory-mapped feature cache."""
+    from carttrack.localizers.retrieval import RetrievalLocalizer
+    store = FeatureStore(EfficientNetLite0(cache_dir=cache), cache)
+    variants = [("exact", "exact", 0), (DEFAULT_INDEX, DEFAULT_INDEX, 0)] + \
+        [(f"{DEFAULT_INDEX} + exact re-scoring of the best {r}", DEFAULT_INDEX, r) for r in rescores]
+    errs, secs, mem = {}, {}, {}
+    for label, index, rescore in variants:
+        for video, refs in lovo_folds(ds):
+            loc = RetrievalLocalizer(store, k=k, index=index, rescore=rescore)
+            before = _rss_kb()
+            loc.fit(refs)
+            for method in ("none", "tc"):
+                t0 = time.perf_counter()
+                m = loc.localize_tc(video) if method == "tc" else loc.localize(video)
+                secs[(label, method)] = secs.get((label, method), 0.0) + time.perf_counter() - t0
+                errs[(label, method, video.video_id)] = position_error_m(m.best().pos_m, video.pos_m)
+            after = _rss_kb()
+            rows = getattr(loc.index, "exact_rows", None)
+            mem.setdefault(label, []).append((loc.index.nbytes, len(loc.index),
+                                              0 if rows is None else sum(p.nbytes for p in rows.parts),
+                                              0 if rows is None else rows.nbytes,
+                                              after.get("RssFile", 0) - before.get("RssFile", 0),
+                                              after.get("RssAnon", 0) - before.get("RssAnon", 0)))
+            del loc
+    vids = list(ds.labelled_ids)
+    n_frames = sum(len(ds.video(v)) for v in vids)
+    out = [f"Leave-one-video-out over videos {','.join(map(str, vids))} (cnn, top-{k}; `none`: 1-NN, `tc`: the "
+           "paper's 4 m temporal constraint). Position error of the top candidate, pooled over the "
+           f"{n_frames} frames, and per video (mean / median). Memory per fold: the index (codes + poses + "
+           "quantizer) in process memory; the exact rows memory-mapped from the feature cache (pages read on "
+           "access: page cache, reclaimable, shared with every process reading the cache); the change of this "
+           "process's file-backed and anonymous resident memory over fit + both searches (mean of the folds; "
+           "the first fold also pays the imports).\n",
+           "| index | method | mean (m) | median (m) | > 2 m | per video: " + ", ".join(map(str, vids)) +
+           " | ms/frame | index MB per 13,000 frames | exact rows mapped (MB, fold) | rows in memory (MB) | "
+           "RssFile +MB | RssAnon +MB |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for label, _, _ in variants:
+        ms = mem[label]
+        nb = np.array([x[0] for x in ms], float)
+        nr = np.array([x[1] for x in ms], float)
+        per_frame = np.polyfit(nr, nb, 1) if len(set(nr)) > 1 else (nb[0] / nr[0], 0.0)
+        mb13 = (per_frame[0] * FRAMES_PER_STORE + per_frame[1]) / 1e6
+        for method in ("none", "tc"):
+            pe = np.concatenate([errs[(label, method, v)] for v in vids])
+            pv = ", ".join(f"{errs[(label, method, v)].mean():.3f} / {np.median(errs[(label, method, v)]):.3f}"
+                           for v in vids)
+            out.append(f"| {label} | {method} | {pe.mean():.3f} | {np.median(pe):.3f} | "
+                       f"{100 * np.mean(pe > 2):.2f} % | {pv} | {1e3 * secs[(label, method)] / n_frames:.3f} | "
+                       f"{mb13:.1f} | {np.mean([x[2] for x in ms]) / 1e6:.1f} | "
+                       f"{np.mean([x[3] for x in ms]) / 1e6:.1f} | {np.mean([x[4] for x in ms]) / 1024:.1f} | "
+                       f"{np.mean([x[5] for x in ms]) / 1024:.1f} |")
+    return "\n".join(out) + "\n"
+
+
 # ---------------------------------------------------------------------------- geometry
 
 def _median_rounds(fns: dict, rounds: int) -> tuple[dict, dict]:
@@ -541,6 +616,7 @@ def main(argv=None) -> int:
     ap.add_argument("--tracker", default="smoother")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--frames", type=int, default=512, help="frames for the decode and CNN stages")
+    ap.add_argument("--rescores", default="50", help="re-scored candidates of the rescore section")
     ap.add_argument("--geometry-frames", type=int, default=150, help="frames for the geometry section")
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the geometry section")
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
@@ -559,6 +635,8 @@ def main(argv=None) -> int:
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 128)
+        elif s == "rescore":
+            body = rescore_section(ds, cache, args.k, tuple(int(x) for x in args.rescores.split(",")))
         elif s == "geometry":
             body = geometry_section(ds, cache, args.video, args.geometry_frames, args.k, args.rounds)
         elif s == "stages":

@@ -8,7 +8,11 @@ The reference descriptors are held exactly (:class:`RetrievalIndex`, float32) or
 compactly (:class:`CompactIndex`, see :class:`IndexSpec`; default ``sq6``: faiss
 6-bit scalar quantization, trained on the reference set only), optionally after a
 PCA fitted on the reference set only; similarities are those of the reconstructed
-references, so scores stay cosines on the same scale.
+references, so scores stay cosines on the same scale. A compact index can carry the
+exact descriptors as :class:`ExactRows` (memory-mapped from the feature cache, not in
+process memory): then the ``rescore`` best candidates of every search (and of every
+4 m window of :func:`temporal_constraint`) are re-scored with the exact cosines, so the
+ranking is the exact index's wherever the exact winner is among them.
 """
 from __future__ import annotations
 
@@ -57,16 +61,30 @@ class RetrievalIndex:
     def similarity(self, query: np.ndarray) -> np.ndarray:
         return np.asarray(query, np.float32) @ self.features.T
 
+    @property
+    def rescore_n(self) -> int:
+        """How many of the best candidates :meth:`rescore` re-scores (0: none, exact scores)."""
+        return 0
+
+    def rescore(self, query: np.ndarray, cand: np.ndarray, sim: np.ndarray) -> np.ndarray:
+        """Exact similarities of candidates ``cand`` (N, m) of queries (N, D) whose
+        index similarities are ``sim``; this index's scores are exact already."""
+        return sim
+
     def top_k(self, query: np.ndarray, k: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
-        """Indices (N, k) and similarities (N, k) of the k most similar references, best first."""
+        """Indices (N, k) and similarities (N, k) of the k most similar references, best
+        first (the best ``rescore_n`` re-scored exactly first, when the index can)."""
         k = min(k, len(self))
+        kk = min(max(k, self.rescore_n), len(self))
         idx = np.empty((len(query), k), np.int64)
         sim = np.empty((len(query), k), np.float32)
         for s in range(0, len(query), chunk):
-            S = self.similarity(query[s:s + chunk])
-            part = np.argpartition(-S, k - 1, axis=1)[:, :k] if k < S.shape[1] else np.tile(np.arange(k), (len(S), 1))
-            ps = np.take_along_axis(S, part, 1)
-            order = np.argsort(-ps, axis=1, kind="stable")
+            q = np.asarray(query[s:s + chunk], np.float32)
+            S = self.similarity(q)
+            part = np.argpartition(-S, kk - 1, axis=1)[:, :kk] if kk < S.shape[1] else \
+                np.tile(np.arange(kk), (len(S), 1))
+            ps = self.rescore(q, part, np.take_along_axis(S, part, 1))
+            order = np.argsort(-ps, axis=1, kind="stable")[:, :k]
             idx[s:s + chunk] = np.take_along_axis(part, order, 1)
             sim[s:s + chunk] = np.take_along_axis(ps, order, 1)
         return idx, sim
@@ -77,6 +95,40 @@ class RetrievalIndex:
 
 
 DEFAULT_INDEX = "sq6"  # 6-bit scalar quantization (faiss): measured in evaluation/results_speed.md
+DEFAULT_RESCORE = 50  # candidates re-scored exactly when the exact rows are at hand (results_speed.md)
+
+
+class ExactRows:
+    """The exact float32 descriptors of an index's references, read by row: a list of
+    per-video arrays (memory-mapped cache entries, or in memory) in the index's order,
+    never concatenated."""
+
+    def __init__(self, parts):
+        self.parts = [np.asarray(p) if not isinstance(p, np.memmap) else p for p in parts]
+        self.starts = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    @property
+    def mapped(self) -> bool:
+        return all(isinstance(p, np.memmap) for p in self.parts)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the rows held in process memory (memory-mapped rows count 0)."""
+        return int(sum(p.nbytes for p in self.parts if not isinstance(p, np.memmap)))
+
+    def take(self, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` (any shape) -> float32 array of shape ``idx.shape + (D,)``."""
+        idx = np.asarray(idx)
+        flat = idx.ravel()
+        out = np.empty((len(flat), self.parts[0].shape[1]), np.float32)
+        part = np.searchsorted(self.starts, flat, side="right") - 1
+        for j in np.unique(part):
+            sel = part == j
+            out[sel] = self.parts[j][flat[sel] - self.starts[j]]
+        return out.reshape(idx.shape + (out.shape[1],))
 _SPEC = re.compile(r"^(?:exact|f16|(?:pca(?P<dim>\d+)-)?(?:f16|pq(?P<m>\d+)|sq(?P<sq>[468])))$")
 
 
@@ -143,6 +195,32 @@ class CompactIndex(RetrievalIndex):
     components: np.ndarray | None = None  # (d, D) float16, with PCA
     pq: object | None = None              # faiss.ProductQuantizer or ScalarQuantizer
     block: int = 2048
+    exact_rows: ExactRows | None = None   # the exact descriptors, for re-scoring (see ``with_exact``)
+    rescore_top: int = DEFAULT_RESCORE
+
+    def with_exact(self, rows: ExactRows | None, rescore: int = DEFAULT_RESCORE) -> "CompactIndex":
+        """Re-score the best ``rescore`` candidates of each search exactly from ``rows``
+        (the references' float32 descriptors in the index's order)."""
+        if rows is not None and len(rows) != len(self):
+            raise ValueError(f"exact rows for {len(rows)} references, index has {len(self)}")
+        if rescore < 0:
+            raise ValueError("rescore must be >= 0")
+        self.exact_rows, self.rescore_top = rows, int(rescore)
+        return self
+
+    @property
+    def rescore_n(self) -> int:
+        return self.rescore_top if self.exact_rows is not None else 0
+
+    def rescore(self, query: np.ndarray, cand: np.ndarray, sim: np.ndarray) -> np.ndarray:
+        if self.exact_rows is None or self.rescore_top == 0:
+            return sim
+        out = np.empty(cand.shape, np.float32)
+        step = max(1, 4096 // max(cand.shape[1], 1))  # bounded memory: ~4096 rows at a time
+        for s in range(0, len(cand), step):
+            rows = self.exact_rows.take(cand[s:s + step])
+            out[s:s + step] = np.einsum("nmd,nd->nm", rows, np.asarray(query[s:s + step], np.float32))
+        return out
 
     @classmethod
     def from_exact(cls, index: RetrievalIndex, spec: IndexSpec, seed: int = 0,
@@ -274,25 +352,38 @@ class RetrievalLocalizer(RetrievalSearch):
     """Nearest-neighbour retrieval on global features (the paper's 1-NN)."""
 
     def __init__(self, store: FeatureStore, k: int = 10, name: str = "cnn", index: str = DEFAULT_INDEX,
-                 seed: int = 0):
+                 seed: int = 0, rescore: int = DEFAULT_RESCORE):
+        """``rescore``: with a compact ``index``, how many best candidates of each search
+        are re-scored with the exact descriptors, memory-mapped from the feature cache
+        (0: the compact scores as they are)."""
         if k < 1:
             raise ValueError("k must be at least 1")
+        if rescore < 0:
+            raise ValueError("rescore must be >= 0")
         self.store = store
         self.k = int(k)
         self.name = name
         self.index_spec = IndexSpec(index)
         self.seed = int(seed)
+        self.rescore = int(rescore)
         self.index: RetrievalIndex | None = None
 
     @property
     def source(self) -> str:
         from ..cache import stable_hash
         src = f"retrieval:{self.store.extractor.name}-{stable_hash(self.store.extractor.params)}"
-        return src if self.index_spec.exact else f"{src}/{self.index_spec.name}"
+        if self.index_spec.exact:
+            return src
+        return f"{src}/{self.index_spec.name}" + (f"+rescore{self.rescore}" if self.rescore else "")
 
     def fit(self, reference: list[Video]) -> "RetrievalLocalizer":
-        feats = [self.store.video_features(v) for v in reference]
+        if self.index_spec.exact or not self.rescore:
+            feats = [self.store.video_features(v) for v in reference]
+            self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
+            return self
+        feats = [self.store.mapped_video_features(v) for v in reference]  # in memory without a cache
         self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
+        self.index.with_exact(ExactRows(feats), self.rescore)
         return self
 
     def query_features(self, video: Video) -> np.ndarray:
@@ -310,23 +401,33 @@ def temporal_constraint(index: RetrievalIndex, query: np.ndarray, names, t_s, ra
     sim = np.empty((n, k), np.float32)
     valid = np.ones((n, k), bool)
     last = None
+    m = max(k, index.rescore_n)
+
+    def best(q, cand, row):
+        """The best k of ``cand`` (indices, by ``row``): the best ``m`` re-scored exactly."""
+        top = cand[np.argsort(-row[cand], kind="stable")[:m]]
+        ex = index.rescore(q[None], top[None], row[top][None])[0]
+        order = np.argsort(-ex, kind="stable")[:k]
+        return top[order], ex[order]
+
+    everything = np.arange(len(index))
     for s in range(0, n, 512):
-        S = index.similarity(query[s:s + 512])
+        q = np.asarray(query[s:s + 512], np.float32)
+        S = index.similarity(q)
         for j in range(len(S)):
             i = s + j
             row = S[j]
             if last is not None:
                 near = np.nonzero(np.sum((index.pos_m - last) ** 2, axis=1) <= radius_m ** 2)[0]
                 if len(near):
-                    kk = min(k, len(near))
-                    loc = near[np.argsort(-row[near], kind="stable")[:kk]]
-                    idx[i, :kk], sim[i, :kk] = loc, row[loc]
+                    loc, sc = best(q[j], near, row)
+                    kk = len(loc)
+                    idx[i, :kk], sim[i, :kk] = loc, sc
                     if kk < k:
-                        idx[i, kk:], sim[i, kk:], valid[i, kk:] = loc[0], row[loc[0]], False
+                        idx[i, kk:], sim[i, kk:], valid[i, kk:] = loc[0], sc[0], False
                     last = index.pos_m[idx[i, 0]]
                     continue
-            top = np.argsort(-row, kind="stable")[:k]
-            idx[i], sim[i] = top, row[top]
+            idx[i], sim[i] = best(q[j], everything, row)
             last = index.pos_m[idx[i, 0]]
     return Measurements(tuple(names), np.asarray(t_s, float), index.pos_m[idx], index.heading_rad[idx],
                         sim.astype(float), valid, None, idx, source + f"/tc{radius_m:g}m")
