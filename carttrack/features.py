@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import io
 import logging
+import os
 from pathlib import Path
 from typing import Protocol, Sequence
 
@@ -158,6 +159,31 @@ class EfficientNetLite0:
         return out
 
 
+def images_key(image_paths: Sequence[Path], names: Sequence[str]) -> str:
+    """The content key of an image set (:func:`~carttrack.cache.hash_files`: names and
+    bytes, each file's digest memoised while it is unchanged); a missing image is a
+    :class:`DataError` naming its frame."""
+    try:
+        return hash_files(image_paths, list(names))
+    except DataError:
+        missing = [(n, p) for n, p in zip(names, image_paths) if not Path(p).is_file()]
+        if missing:
+            raise DataError(missing[0][1], "image is missing", frame=missing[0][0]) from None
+        raise
+
+
+def _entry_signature(path: Path):
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino, st.st_dev)
+
+
+# cache entries whose checksum and content this process has checked: path -> stat signature
+_VERIFIED_ENTRIES: dict[str, tuple] = {}
+
+
 class FeatureStore:
     """Computes features once per (extractor params, image set) and caches them.
 
@@ -178,14 +204,13 @@ class FeatureStore:
         names = list(names)
         if self.cache_dir is None:
             return self.extractor.extract(list(image_paths), names, progress=self.progress)
-        missing = [(n, p) for n, p in zip(names, image_paths) if not Path(p).is_file()]
-        if missing:
-            raise DataError(missing[0][1], "image is missing", frame=missing[0][0])
-        key = hash_files(image_paths, names)
-        path = self.folder() / f"{key}.npz"
+        path = self.folder() / f"{images_key(image_paths, names)}.npz"
         if path.is_file():
+            sig = _entry_signature(path)
             feats = self._load_entry(path, names)
             if feats is not None:
+                if sig is not None and _entry_signature(path) == sig:
+                    _VERIFIED_ENTRIES[str(path)] = sig
                 log.info("features from cache %s", path)
                 return feats
         feats = self.extractor.extract(list(image_paths), names, progress=self.progress)
@@ -224,16 +249,27 @@ class FeatureStore:
         cache entry (pages are read on access and stay reclaimable page cache, not
         process memory); the in-memory array when there is no cache or the entry cannot
         be mapped. The entry is made (and its checksum checked) by :meth:`features` first."""
-        feats = self.features(image_paths, names)
+        names = list(names)
         if self.cache_dir is None:
-            return feats
-        path = self.folder() / f"{hash_files(image_paths, list(names))}.npz"
+            return self.features(image_paths, names)
+        path = self.folder() / f"{images_key(image_paths, names)}.npz"
+        sig = _entry_signature(path)
+        dim = getattr(self.extractor, "dim", None)
+        if sig is not None and _VERIFIED_ENTRIES.get(str(path)) == sig:  # checked by this process, unchanged
+            try:
+                mapped = npz_member_memmap(path, "features")
+                if mapped.ndim == 2 and len(mapped) == len(names) and dim in (None, mapped.shape[1]):
+                    return mapped
+            except (OSError, ValueError, KeyError):
+                pass
+            _VERIFIED_ENTRIES.pop(str(path), None)
+        feats = self.features(image_paths, names)
         try:
             mapped = npz_member_memmap(path, "features")
         except (OSError, ValueError, KeyError) as e:
             warn_once(f"map:{path}", "cache entry %s cannot be memory-mapped (%s): kept in memory", path, e)
             return feats
-        if mapped.shape != feats.shape or mapped.dtype != feats.dtype or not np.array_equal(mapped[:1], feats[:1]):
+        if mapped.shape != feats.shape or mapped.dtype != feats.dtype or not np.array_equal(mapped, feats):
             warn_once(f"map:{path}", "cache entry %s changed while being mapped: kept in memory", path)
             return feats
         return mapped

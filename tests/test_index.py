@@ -121,7 +121,7 @@ def test_localizer_index_option(tmp_path, tiny_dataset):
     assert type(exact.index) is RetrievalIndex and isinstance(comp.index, CompactIndex)
     me, mc = exact.localize(ds.video(0)), comp.localize(ds.video(0))
     np.testing.assert_array_equal(me.ref_index[:, 0], mc.ref_index[:, 0])
-    assert mc.source == me.source + "/pca16-f16+rescore50"
+    assert mc.source == me.source + "/pca16-f16+rescore10"
     assert RetrievalLocalizer(store, k=3, index="pca16-f16", rescore=0).source == me.source + "/pca16-f16"
     with pytest.raises(ValueError, match="unknown index"):
         make_localizer("cnn", tmp_path, index="pca-big")

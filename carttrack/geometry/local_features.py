@@ -25,9 +25,9 @@ import cv2
 import numpy as np
 
 from ..config import LocalFeatureSection
-from ..cache import atomic_save_npz, hash_files, load_npz, stable_hash
+from ..cache import atomic_save_npz, load_npz, stable_hash
 from ..errors import DataError
-from ..features import IMAGE_SIZE_WH
+from ..features import IMAGE_SIZE_WH, images_key
 
 log = logging.getLogger(__name__)
 
@@ -148,10 +148,7 @@ class LocalFeatureStore:
         return self.cache_dir / "local_features" / f"{self.extractor.name}-{stable_hash(self.extractor.params)}"
 
     def key(self, image_paths: Sequence[Path], names: Sequence[str]) -> str:
-        missing = [(n, p) for n, p in zip(names, image_paths) if not Path(p).is_file()]
-        if missing:
-            raise DataError(missing[0][1], "image is missing", frame=missing[0][0])
-        return hash_files(image_paths, list(names))
+        return images_key(image_paths, names)
 
     def features(self, image_paths: Sequence[Path], names: Sequence[str]) -> LocalFeatureSet:
         names = list(names)

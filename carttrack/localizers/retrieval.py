@@ -95,7 +95,7 @@ class RetrievalIndex:
 
 
 DEFAULT_INDEX = "sq6"  # 6-bit scalar quantization (faiss): measured in evaluation/results_speed.md
-DEFAULT_RESCORE = 50  # candidates re-scored exactly when the exact rows are at hand (results_speed.md)
+DEFAULT_RESCORE = 10  # candidates re-scored exactly when the exact rows are at hand (results_speed.md)
 
 
 class ExactRows:
@@ -219,7 +219,7 @@ class CompactIndex(RetrievalIndex):
         step = max(1, 4096 // max(cand.shape[1], 1))  # bounded memory: ~4096 rows at a time
         for s in range(0, len(cand), step):
             rows = self.exact_rows.take(cand[s:s + step])
-            out[s:s + step] = np.einsum("nmd,nd->nm", rows, np.asarray(query[s:s + step], np.float32))
+            out[s:s + step] = (rows @ np.asarray(query[s:s + step], np.float32)[:, :, None])[:, :, 0]
         return out
 
     @classmethod
@@ -377,17 +377,15 @@ class RetrievalLocalizer(RetrievalSearch):
         return f"{src}/{self.index_spec.name}" + (f"+rescore{self.rescore}" if self.rescore else "")
 
     def fit(self, reference: list[Video]) -> "RetrievalLocalizer":
-        if self.index_spec.exact or not self.rescore:
-            feats = [self.store.video_features(v) for v in reference]
-            self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
-            return self
-        feats = [self.store.mapped_video_features(v) for v in reference]  # in memory without a cache
+        # memory-mapped from the feature cache (checked once per process), in memory without a cache
+        feats = [self.store.mapped_video_features(v) for v in reference]
         self.index = build_index(reference, feats, self.index_spec.name, self.seed, self.store.cache_dir)
-        self.index.with_exact(ExactRows(feats), self.rescore)
+        if isinstance(self.index, CompactIndex) and self.rescore:
+            self.index.with_exact(ExactRows(feats), self.rescore)
         return self
 
     def query_features(self, video: Video) -> np.ndarray:
-        return self.store.video_features(video)
+        return self.store.mapped_video_features(video)
 
 
 def temporal_constraint(index: RetrievalIndex, query: np.ndarray, names, t_s, radius_m: float = 4.0,
