@@ -20,8 +20,11 @@ Sections (``--sections``, any subset, in this order):
 * ``geometry``: SIFT per image, verification of K candidates per frame and visual odometry per
   frame pair, each with one BLAS thread (default) and threaded BLAS, interleaved rounds.
 * ``run``: end to end ``carttrack run VIDEO`` (default 4: the video whose features are
-  *not* cached, against cached reference features) under ``/usr/bin/time -v``: frames/s
-  and peak memory.
+  *not* cached, against cached reference features), ``--no-verify``, under ``/usr/bin/time -v``:
+  frames/s and peak memory.
+* ``run-all``: the same with everything ``run`` does by default (the query's SIFT and the
+  verification of its candidates), the references' local features, camera and verified
+  calibration pairs prepared in the cache first.
 * ``first``: ``carttrack run VIDEO --cache EMPTY`` from an empty cache (model export,
   every reference and query feature, calibration, tracker): minutes and peak memory.
 
@@ -61,7 +64,7 @@ from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  
 from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
 from carttrack.pose import position_error_m  # noqa: E402
 
-SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "first")
+SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "run-all", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
@@ -69,6 +72,7 @@ TITLES = {"index": "Compact reference index", "index-tracker": "Compact referenc
           "rescore": "Compact index with exact re-scoring: 1-NN and the 4 m temporal constraint",
           "layout": "CNN thread and batch layout",
           "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
+          "run-all": "End to end, everything on: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
 
@@ -263,12 +267,33 @@ def _extract(ctx):
     return secs, n, "the next batch decoded in a thread while the network runs"
 
 
-@stage("cached features of the references: hash the images + load the npz (run does it 5 times)")
+@stage("cached features of the references, first time in a process: hash every image, load + checksum the npz, "
+       "memory-map it")
 def _cache_load(ctx):
+    import carttrack.cache as cache_mod
+    import carttrack.features as features_mod
+    cache_mod._FILE_DIGESTS.clear()
+    features_mod._VERIFIED_ENTRIES.clear()
     store = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
-    secs, _ = _timed(lambda: [store.video_features(r) for r in ctx["refs"]])
+    secs, _ = _timed(lambda: [store.mapped_video_features(r) for r in ctx["refs"]])
     return secs, len(ctx["query"]), (f"{sum(len(r) for r in ctx['refs'])} reference frames once; per query "
-                                     "frame; `run` loads every reference video again in each calibration pair")
+                                     "frame")
+
+
+@stage("the same again (what `run`'s other 4 loads of each reference video cost): memoised image digests "
+       "(one stat per image), the checked entry memory-mapped")
+def _cache_load_again(ctx):
+    store = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
+    secs, _ = _timed(lambda: [store.mapped_video_features(r) for r in ctx["refs"]])
+    cold = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
+    import carttrack.cache as cache_mod
+    saved = dict(cache_mod._FILE_DIGESTS)
+    cache_mod._FILE_DIGESTS.clear()
+    before, _ = _timed(lambda: [cold.video_features(r) for r in ctx["refs"]])  # each image hashed, npz loaded
+    cache_mod._FILE_DIGESTS.update(saved)
+    return secs, len(ctx["query"]), (f"before this branch every load hashed every image and loaded the npz "
+                                     f"again: {1e3 * before / len(ctx['query']):.3f} ms per query frame in "
+                                     "this run")
 
 
 def _retrieval(ctx, index_name):
@@ -533,15 +558,19 @@ def timed_run(args_list: list[str], cache: Path) -> dict:
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-2000:]}")
     m = re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr)
+    cpu = [float(x) for x in re.findall(r"(?:User|System) time \(seconds\): ([\d.]+)", p.stderr)]
     return {"wall_s": wall, "peak_mb": int(m.group(1)) / 1024 if m else float("nan"), "stdout": p.stdout,
+            "cpu_s": sum(cpu) if cpu else float("nan"),
             "cmd": " ".join(["carttrack", "run", *args_list, "--cache", str(cache), "--no-progress"])}
 
 
-def reference_cache(ds, cache: Path, video_id: int, dest: Path) -> None:
+def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False) -> None:
     """A cache holding only what derives from the reference videos: their features and
     the exported model (copied from ``cache``), and the default index's PCA of the
     reference set and of each leave-one-out subset (the calibration pairs' indexes),
-    fitted here on the references alone. The query video is new to it."""
+    fitted here on the references alone. With ``geometry`` also the references' local
+    features (linked from ``cache``), the camera calibrated on them and the verified
+    calibration pairs (computed here). The query video is new to it."""
     ex = EfficientNetLite0(cache_dir=cache)
     ex.session()  # export once into the source cache if needed
     src = FeatureStore(ex, cache)
@@ -557,16 +586,33 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path) -> None:
     feats = {r.video_id: dst.video_features(r) for r in refs}
     for subset in [refs] + [[o for o in refs if o is not r] for r in refs]:
         build_index(subset, [feats[o.video_id] for o in subset], DEFAULT_INDEX, cache_dir=dest)
+    if geometry:
+        from carttrack.geometry.local_features import LocalFeatureStore, SiftExtractor
+        from carttrack.pipeline import calibration_pairs, make_geometry
+        geo = make_geometry(dest)
+        src_lf = LocalFeatureStore(SiftExtractor(geo.cfg.local_features), cache)
+        dst_lf = geo.store
+        dst_lf.folder().mkdir(parents=True, exist_ok=True)
+        for r in refs:
+            src_lf.video_features(r)  # computed into the shared cache if missing
+            name = f"{src_lf.key(r.image_paths, r.names)}.npz"
+            (dst_lf.folder() / name).symlink_to(src_lf.folder() / name)
+        calibration_pairs("cnn", refs, dest, 10, geometry=geo)  # camera + verified pairs, cached in dest
 
 
-def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool) -> str:
+def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
+                geometry: bool = False) -> str:
     n = len(ds.video(video_id))
     n_ref = sum(len(r) for r in reference_for(ds, video_id))
     tmp = Path(tempfile.mkdtemp(prefix="carttrack_empty_" if first else "carttrack_refs_"))
     try:
         if not first:
-            reference_cache(ds, cache, video_id, tmp)
+            t0 = time.perf_counter()
+            reference_cache(ds, cache, video_id, tmp, geometry)
+            prep_s = time.perf_counter() - t0
         args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
+        if not geometry:
+            args.append("--no-verify")
         r = timed_run(args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -574,16 +620,25 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     cmd = re.sub(r"/tmp/carttrack_\w+", "/tmp/TMP", r["cmd"])
     if first:
         what = (f"First run from an empty cache: the ONNX export, the features of all {n_ref + n} frames "
-                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`.")
+                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`, `--no-verify`.")
         target = f"{r['wall_s'] / 60:.2f} min (target <= 2 min: {'ok' if r['wall_s'] <= 120 else 'MISSED'})"
+    elif geometry:
+        what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their CNN and local "
+                "features, the camera calibrated on them, the verified calibration pairs (prepared in "
+                f"{prep_s:.0f} s, not counted), the cached ONNX model); everything `run` does by default: "
+                f"the query's CNN features and SIFT, verification of its candidates, tracker `{tracker}`. "
+                "Visual odometry is not part of `run` on this branch.")
+        fps = n / r["wall_s"]
+        target = f"{fps:.1f} frames/s (target >= 40: {'ok' if fps >= 40 else 'MISSED'})"
     else:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their features, "
                 f"the default index's PCA of the reference set and of its leave-one-out subsets, all fitted on "
-                f"the references alone) and the cached ONNX model; tracker `{tracker}`, no verification.")
+                f"the references alone) and the cached ONNX model; tracker `{tracker}`, `--no-verify`.")
         fps = n / r["wall_s"]
         target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
-    return (f"{what}\n\n| command | wall s | result | peak memory (max RSS) |\n|---|---|---|---|\n"
-            f"| `{cmd}` | {r['wall_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
+    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
+            f"|---|---|---|---|---|\n"
+            f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
             f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |\n\n"
             f"Wall time includes the Python start and the imports. {errs[0] if errs else ''}\n")
 
@@ -642,7 +697,8 @@ def main(argv=None) -> int:
         elif s == "stages":
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:
-            body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"))
+            body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"),
+                               geometry=(s == "run-all"))
         atomic_write_text(ARTIFACTS / f"{s}.md", header(TITLES[s], argv) + body)
         print(header(TITLES[s], argv) + body, flush=True)
     atomic_write_text(args.out, assemble())
