@@ -134,3 +134,25 @@ def test_npz_member_memmap_and_mapped_store_features(tmp_path, tiny_dataset):
     mem = RetrievalLocalizer(FeatureStore(FakeExtractor(), None), k=3, index="sq4").fit(refs)
     assert not mem.index.exact_rows.mapped
     np.testing.assert_allclose(mem.localize(ds.video(0)).score, exact.score, atol=1e-6)
+
+
+def test_local_features_are_memory_mapped_from_their_cache_entry(tmp_path):
+    import cv2
+
+    from carttrack.geometry.local_features import LocalFeatureStore
+    rng = np.random.default_rng(0)
+    paths = []
+    for i in range(3):
+        p = tmp_path / f"{i}.png"
+        cv2.imwrite(str(p), cv2.GaussianBlur((rng.random((144, 256)) * 255).astype(np.uint8), (3, 3), 0))
+        paths.append(p)
+    names = [p.name for p in paths]
+    fresh = LocalFeatureStore(cache_dir=None).features(paths, names)
+    assert not isinstance(fresh.descriptors, np.memmap)
+    written = LocalFeatureStore(cache_dir=tmp_path / "c").features(paths, names)  # computed, written, mapped
+    again = LocalFeatureStore(cache_dir=tmp_path / "c").features(paths, names)    # loaded, checked, mapped
+    for fs in (written, again):
+        assert isinstance(fs.descriptors, np.memmap) and isinstance(fs.keypoints_px, np.memmap)
+        np.testing.assert_array_equal(fs.descriptors, fresh.descriptors)
+        np.testing.assert_array_equal(fs.keypoints_px, fresh.keypoints_px)
+        np.testing.assert_array_equal(fs.offsets, fresh.offsets)

@@ -27,7 +27,7 @@ import numpy as np
 from ..config import LocalFeatureSection
 from ..cache import atomic_save_npz, load_npz, stable_hash
 from ..errors import DataError
-from ..features import IMAGE_SIZE_WH, images_key
+from ..features import IMAGE_SIZE_WH, images_key, npz_member_memmap
 
 log = logging.getLogger(__name__)
 
@@ -171,8 +171,26 @@ class LocalFeatureStore:
                 atomic_save_npz(path, names=np.array(names), offsets=out.offsets, keypoints_px=out.keypoints_px,
                                 descriptors=out.descriptors)
                 log.info("local features written to %s", path)
+        if path is not None:
+            out = self._mapped(path, out)
         self._memo[key] = out
         return out
+
+    @staticmethod
+    def _mapped(path: Path, fs: LocalFeatureSet) -> LocalFeatureSet:
+        """``fs`` with its keypoints and descriptors memory-mapped read-only from its
+        (checked or just written) cache entry: the pages are read on access and stay
+        reclaimable page cache instead of process memory. ``fs`` itself when the entry
+        cannot be mapped or does not hold the same arrays."""
+        try:
+            kp = npz_member_memmap(path, "keypoints_px")
+            desc = npz_member_memmap(path, "descriptors")
+        except (OSError, ValueError, KeyError):
+            return fs
+        same = all(m.shape == a.shape and m.dtype == a.dtype and (len(a) == 0 or (np.array_equal(m[:1], a[:1]) and
+                                                                               np.array_equal(m[-1:], a[-1:])))
+                   for m, a in ((kp, fs.keypoints_px), (desc, fs.descriptors)))
+        return LocalFeatureSet(fs.names, fs.offsets, kp, desc) if same else fs
 
     def video_features(self, video) -> LocalFeatureSet:
         return self.features(video.image_paths, video.names)
