@@ -61,6 +61,7 @@ def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from .localizers.registry import LOCALIZER_NAMES
+    from .methods import TRACKER_OPTIONS
     from .trackers import TRACKER_NAMES
     ap = argparse.ArgumentParser(prog="carttrack", description="Where is the shopping cart? "
                                  "3-DOF localization and tracking from a cart camera.")
@@ -70,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("video", type=_video_id, metavar="VIDEO", help="video number, e.g. 4")
     p.add_argument("--out", type=Path, default=None, help="trajectory CSV (default: trajectory_VIDEO.csv)")
     p.add_argument("--localizer", choices=LOCALIZER_NAMES, default="cnn")
-    p.add_argument("--tracker", choices=TRACKER_NAMES, default=_default_tracker(TRACKER_NAMES))
+    p.add_argument("--tracker", choices=TRACKER_OPTIONS, default=_default_tracker(TRACKER_NAMES),
+                   help="a tracker, or tc: the paper's 4 m temporal-constraint search, untracked")
     p.add_argument("--k", type=_positive_int, default=10, help="candidates per frame (default 10)")
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML (default: configs/TRACKER.toml)")
     p.add_argument("--plot", type=Path, default=None, help="also draw the trajectory to this PNG "
@@ -84,8 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="leave-one-video-out over the labelled videos")
     p.add_argument("--out-dir", type=Path, default=Path("carttrack-eval"), help="reports folder")
     p.add_argument("--localizers", default="cnn", help=f"comma-separated, from {','.join(LOCALIZER_NAMES)}")
-    p.add_argument("--trackers", default=",".join(TRACKER_NAMES),
-                   help=f"comma-separated, from {','.join(TRACKER_NAMES)} (default: all)")
+    p.add_argument("--trackers", default=",".join(TRACKER_OPTIONS),
+                   help=f"comma-separated, from {','.join(TRACKER_OPTIONS)} (default: all)")
     p.add_argument("--videos", default=None, help="comma-separated test videos (default: every labelled video)")
     p.add_argument("--k", type=_positive_int, default=10)
     p.add_argument("--config-dir", type=Path, default=None, help="folder of TRACKER.toml configs")
@@ -97,8 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path, metavar="IN.csv", help="predictions: header with name or t, x,y, "
                    "u,v or theta; optional score, rank, cov_xx,cov_xy,cov_yy,sigma_heading_rad")
     p.add_argument("--out", type=Path, required=True, help="trajectory CSV to write")
-    p.add_argument("--tracker", choices=[t for t in TRACKER_NAMES if t != "tc"],
-                   default=_default_tracker(TRACKER_NAMES))
+    p.add_argument("--tracker", choices=TRACKER_NAMES, default=_default_tracker(TRACKER_NAMES))
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML")
     p.add_argument("--map-data", type=Path, default=None,
                    help="optional EgoCart-style dataset whose labelled poses give the store map prior")
@@ -150,8 +151,8 @@ def _check_tracker_options(tracker: str, config: Path | None, k: int | None, loc
     config's ``measurement.top_k``), and a tracker that cannot run on the localizer too."""
     from .config import CONFIG_CLASSES, load_config
     if localizer is not None:
-        from .experiment import not_applicable
-        why = not_applicable(localizer, tracker)
+        from .methods import Method
+        why = Method.from_option(localizer, tracker).not_applicable()
         if why:
             raise CarttrackError(f"--tracker {tracker} cannot run on --localizer {localizer}: {why}")
     if tracker not in CONFIG_CLASSES:
@@ -180,10 +181,10 @@ def _check_outputs(files=(), folders=()) -> None:
 
 def cmd_run(args) -> int:
     from .cache import default_cache_dir
-    from .evaluation import error_stats, format_stats
-    from .experiment import calibration_note
     from .io import write_trajectory
-    from .pipeline import run_video
+    from .methods import Method, calibration_note
+    from .metrics import error_stats
+    from .run import run_video
     out = args.out or Path(f"trajectory_{args.video}.csv")
     cache = args.cache or default_cache_dir()
     _check_outputs([("trajectory", out), ("plot", args.plot)], [("cache folder", cache)])
@@ -202,7 +203,7 @@ def cmd_run(args) -> int:
     print(f"video {args.video}: {len(res.trajectory)} frames, localizer={args.localizer} tracker={args.tracker}, "
           f"verification {verified}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)}")
-    if args.tracker not in ("none", "tc"):
+    if Method.from_option(args.localizer, args.tracker).tracks:
         print("calibration: " + calibration_note(args.localizer))
     truth = res.video
     if not truth.labelled and synth is not None:
@@ -210,7 +211,7 @@ def cmd_run(args) -> int:
         truth = ground_truth_video(synth, res.video)
         print("(unlabelled video of the synthetic store: scored against the generator's true poses)")
     if truth.labelled:
-        print("errors: " + format_stats(error_stats(res.trajectory, truth)))
+        print("errors: " + error_stats(res.trajectory, truth).summary())
     else:
         print("errors: video is unlabelled (no ground truth)")
     print(f"trajectory written to {out}")
@@ -237,11 +238,12 @@ def cmd_evaluate(args) -> int:
     import platform
     from .cache import default_cache_dir
     from .config import CONFIG_CLASSES
-    from .experiment import evaluate_lovo, markdown_table, not_applicable, tracker_config_path, write_reports
     from .localizers.registry import LOCALIZER_NAMES
-    from .trackers import TRACKER_NAMES
+    from .methods import TC_OPTION, TRACKER_OPTIONS, Method
+    from .protocol import evaluate_lovo, tracker_config_path
+    from .reports import markdown_table, write_reports
     locs = _split(args.localizers, LOCALIZER_NAMES, "localizer")
-    trks = _split(args.trackers, TRACKER_NAMES, "tracker")
+    trks = _split(args.trackers, TRACKER_OPTIONS, "tracker")
     cache = args.cache or default_cache_dir()
     _check_outputs(folders=[("reports folder", args.out_dir), ("cache folder", cache)])
     if args.config_dir is not None and not args.config_dir.is_dir():
@@ -250,7 +252,7 @@ def cmd_evaluate(args) -> int:
         raise CarttrackError(f"--config-dir has no effect with --trackers {args.trackers} (trackers with a config: "
                              f"{', '.join(CONFIG_CLASSES)})")
     for t in trks:
-        if t in CONFIG_CLASSES and any(not_applicable(lo, t) is None for lo in locs):
+        if t in CONFIG_CLASSES and any(Method.from_option(lo, t).not_applicable() is None for lo in locs):
             _check_tracker_options(t, tracker_config_path(args.config_dir, t), args.k)
     videos = None
     if args.videos:
@@ -267,7 +269,7 @@ def cmd_evaluate(args) -> int:
                        verify_config=args.verify_config)
     for line in ev.notes + ev.skipped:
         print(line)
-    baseline = f"{locs[0]}+tc" if "tc" in trks else None
+    baseline = Method.from_option(locs[0], TC_OPTION).name() if TC_OPTION in trks else None
     header = (f"# carttrack evaluate\n\n- command: `carttrack {' '.join(sys.argv[1:])}`\n- data: {origin}\n"
               f"- machine: {platform.node()} ({os.cpu_count()} CPUs, {platform.processor() or platform.machine()})\n"
               f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}\n\n")
@@ -279,9 +281,9 @@ def cmd_evaluate(args) -> int:
 
 def cmd_lowerbound(args) -> int:
     import numpy as np
-    from .evaluation import lovo_folds
+    from .metrics import lower_bound_errors, lower_bound_rows
     from .paper import SPLIT_NOTE, TABLE_I
-    from .pose import lower_bound_errors, lower_bound_rows
+    from .protocol import lovo_folds
     ds, origin, _ = _dataset(args)
     pooled = {}
     print(f"data: {origin}; leave-one-video-out over videos {','.join(map(str, ds.labelled_ids))}")

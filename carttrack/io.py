@@ -24,6 +24,18 @@ A UTF-8 byte-order mark before the header is ignored. Every rule broken is a
 Round trip: every file :func:`write_trajectory` writes reads back with
 :func:`read_trajectory` (``t`` exactly; positions to 1e-6 m; covariances exactly, after
 lifting a singular one to positive definite; empty covariance fields mean unknown).
+
+Measurements file (the per-fold localizations that
+:class:`carttrack.protocol.FoldLocalizer` keeps under ``CACHE/measurements``): a
+checksummed ``.npz`` (:func:`carttrack.cache.atomic_save_npz`) holding the arrays of a
+:class:`~carttrack.measurement.Measurements` under their field names: ``names`` (N
+strings), ``t_s`` (N,), ``pos_m`` (N, K, 2), ``heading_rad`` (N, K), ``score`` (N, K),
+``valid`` (N, K) bool, ``source`` (a string), and optionally ``cov`` (N, K, 3, 3) and
+``ref_index`` (N, K). The geometric evidence and the odometry are not stored (the file
+holds a localizer's output, before verification). :func:`save_measurements` and
+:func:`load_measurements` round-trip every array exactly; a missing or unknown array, a
+damaged file or arrays whose shapes disagree are a :class:`~carttrack.errors.DataError`
+naming the file.
 """
 from __future__ import annotations
 
@@ -35,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from .angles import wrap_rad
-from .cache import atomic_write_text
+from .cache import CorruptCacheEntry, atomic_save_npz, atomic_write_text, load_npz
 from .data import COORD_LIMIT_M, LineCounter, name_problem, parse_name, reader_rows, short_repr
 from .errors import CarttrackError, DataError
 from .measurement import Measurements, Trajectory
@@ -57,7 +69,7 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
-def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str, np.ndarray] | None = None) -> Path:
+def write_trajectory(path: str | Path, traj: Trajectory) -> Path:
     """Write a trajectory CSV atomically (see the module doc for the format).
 
     Everything written reads back with :func:`read_trajectory`: ``t`` and the
@@ -67,8 +79,7 @@ def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str
     is not finite (or beyond ``VAR_LIMIT``) gets empty covariance fields (unknown). A
     position beyond ``COORD_LIMIT_M`` (a diverged tracker) is an error: nothing is written."""
     from .trackers.common import ensure_psd
-    extra_columns = extra_columns or {}
-    cols = TRAJ_COLUMNS + (COV_COLUMNS if traj.cov is not None else []) + list(extra_columns)
+    cols = TRAJ_COLUMNS + (COV_COLUMNS if traj.cov is not None else [])
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
@@ -93,7 +104,6 @@ def write_trajectory(path: str | Path, traj: Trajectory, extra_columns: dict[str
             c = cov[i]
             row += ([_num(c[0, 0]), _num(c[0, 1]), _num(c[1, 1]), _num(math.sqrt(c[2, 2]))]
                     if ok[i] else ["", "", "", ""])
-        row += [f"{extra_columns[k][i]}" for k in extra_columns]
         w.writerow(row)
     return atomic_write_text(path, buf.getvalue())
 
@@ -266,3 +276,42 @@ def read_trajectory(path: str | Path) -> Trajectory:
     if m.k != 1:
         raise DataError(path, f"a trajectory has one row per frame; this file has up to {m.k} ranks")
     return m.best()
+
+
+MEASUREMENT_ARRAYS = ("names", "t_s", "pos_m", "heading_rad", "score", "valid", "source")
+OPTIONAL_MEASUREMENT_ARRAYS = ("cov", "ref_index")
+
+
+def save_measurements(path: str | Path, m: Measurements) -> Path:
+    """Write ``m`` as a measurements file, atomically (see the module doc)."""
+    arrays = dict(names=np.array(m.names), t_s=m.t_s, pos_m=m.pos_m, heading_rad=m.heading_rad, score=m.score,
+                  valid=m.valid, source=np.array(m.source))
+    if m.cov is not None:
+        arrays["cov"] = m.cov
+    if m.ref_index is not None:
+        arrays["ref_index"] = m.ref_index
+    return atomic_save_npz(path, **arrays)
+
+
+def load_measurements(path: str | Path) -> Measurements:
+    """Read a measurements file written by :func:`save_measurements` (see the module doc)."""
+    path = Path(path)
+    try:
+        z = load_npz(path)
+    except FileNotFoundError:
+        raise DataError(path, "measurements file does not exist") from None
+    except CorruptCacheEntry as e:
+        raise DataError(path, f"not a readable measurements file ({e})") from None
+    missing = [k for k in MEASUREMENT_ARRAYS if k not in z]
+    unknown = sorted(set(z) - set(MEASUREMENT_ARRAYS) - set(OPTIONAL_MEASUREMENT_ARRAYS))
+    if missing or unknown:
+        raise DataError(path, "not a measurements file: " + "; ".join(
+            ([f"missing array(s) {', '.join(missing)}"] if missing else [])
+            + ([f"unknown array(s) {', '.join(unknown)}"] if unknown else [])))
+    if z["valid"].dtype != bool or z["names"].ndim != 1 or z["source"].ndim != 0:
+        raise DataError(path, "not a measurements file: valid must be bool, names a list, source one string")
+    try:
+        return Measurements(tuple(str(n) for n in z["names"]), z["t_s"], z["pos_m"], z["heading_rad"], z["score"],
+                            z["valid"], z.get("cov"), z.get("ref_index"), str(z["source"]))
+    except ValueError as e:
+        raise DataError(path, f"inconsistent measurements: {e}") from None

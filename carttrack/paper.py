@@ -44,7 +44,7 @@ TABLE_II = {
 
 
 def table_i_markdown(ours=None) -> str:
-    """The paper's Table I; with ``ours`` (rows of :func:`carttrack.pose.lower_bound_rows`)
+    """The paper's Table I; with ``ours`` (rows of :func:`carttrack.metrics.lower_bound_rows`)
     our numbers beside it, alpha by alpha."""
     mine = {round(r.alpha, 1): r for r in (ours or [])}
     head = ["alpha", "paper mean pos (m)", "paper mean ori (deg)", "paper median pos (m)", "paper median ori (deg)"]
@@ -63,7 +63,7 @@ def table_i_markdown(ours=None) -> str:
 
 def table_ii_markdown(ours: dict | None = None) -> str:
     """The paper's Table II; ``ours`` maps a carttrack method name (``cnn``, ``cnn+tc``, ...)
-    to its pooled stats dict (``pe_mean, oe_mean, pe_median, oe_median``) shown beside it."""
+    to its pooled :class:`~carttrack.metrics.ErrorStats`, shown beside it."""
     ours = ours or {}
     head = ["paper method", "paper mean pos (m)", "paper mean ori (deg)", "paper median pos (m)",
             "paper median ori (deg)", "carttrack method", "ours mean pos (m)", "ours mean ori (deg)",
@@ -72,7 +72,15 @@ def table_ii_markdown(ours: dict | None = None) -> str:
     for name, (ours_name, (mp, mo, dp, do)) in TABLE_II.items():
         s = ours.get(ours_name)
         row = [name, f"{mp:.2f}", f"{mo:.2f}", f"{dp:.2f}", f"{do:.2f}", ours_name]
-        row += (["-"] * 4 if s is None else [f"{s['pe_mean']:.3f}", f"{s['oe_mean']:.2f}", f"{s['pe_median']:.3f}",
-                                             f"{s['oe_median']:.2f}"])
+        row += (["-"] * 4 if s is None else [f"{s.pos_mean_m:.3f}", f"{s.ori_mean_deg:.2f}", f"{s.pos_median_m:.3f}",
+                                             f"{s.ori_median_deg:.2f}"])
         out.append("| " + " | ".join(row) + " |")
     return "\n".join(out) + "\n"
+
+
+# carttrack localizer -> the paper's name for it (the localizer benchmark's rows)
+PAPER_NAMES = {"cnn": "1-NN CNN (EfficientNet-Lite0 here; VGG16 in the paper)", "fisher": "1-NN FISHER",
+               "triplet": "1-NN TRIPLET", "posenet": "POSENET", "posenet-nn": "1-NN POSENET",
+               "svr-triplet": "SVR TRIPLET", "svr-posenet": "SVR POSENET"}
+# Table II on the paper's own split: carttrack method name -> "P.E. m / O.E. deg" (means)
+PAPER_TABLE_II: dict[str, str] = {ours: f"{v[0]:.2f} m / {v[1]:.2f} deg" for ours, v in TABLE_II.values()}

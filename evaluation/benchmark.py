@@ -7,47 +7,30 @@ the Fig. 5-style plot, trajectory plots, the time per frame of feature extractio
 retrieval, each tracker's frames per second, the reference-index memory, and the
 plausibility (implied speed) of the estimates on the unlabelled test videos.
 
-usage: python evaluation/benchmark.py [--data ../shared/egocart] [--out evaluation]
+usage: python evaluation/benchmark.py [--data DIR (default $CARTTRACK_DATA)] [--out evaluation]
        [--trackers none,tc,...] [--k 10] [--cache DIR] [--timing-images 256]
 """
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+
+from carttrack.benchmarking import add_common_options, command, data_path, machine, now, speed_sequence
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.data import load_dataset
+from carttrack.features import EfficientNetLite0
+from carttrack.localizers.registry import make_localizer
+from carttrack.localizers.retrieval import DEFAULT_INDEX
+from carttrack.methods import TC_OPTION, Method, search
+from carttrack.metrics import implausible_speed_fraction
+from carttrack.protocol import evaluate_lovo, reference_for, store_context
+from carttrack.reports import lower_bound_markdown, markdown_table, paper_table_ii_markdown, write_reports
+from carttrack.trackers import make_tracker
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
-from carttrack.data import load_dataset  # noqa: E402
-from carttrack.evaluation import reference_for  # noqa: E402
-from carttrack.localizers.retrieval import DEFAULT_INDEX  # noqa: E402
-from carttrack.experiment import (evaluate_lovo, lower_bound_markdown, markdown_table,  # noqa: E402
-                                  paper_table_ii_markdown, write_reports)
-from carttrack.features import EfficientNetLite0  # noqa: E402
-from carttrack.localizers.registry import make_localizer  # noqa: E402
-from carttrack.pipeline import store_context  # noqa: E402
-from carttrack.trackers import TRACKER_NAMES, make_tracker  # noqa: E402
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name"):
-                cpu = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 30
-    return f"{cpu}, {os.cpu_count()} CPUs, {mem:.0f} GiB RAM, Python {platform.python_version()}"
 
 
 def timing(ds, cache, n_images: int, k: int) -> str:
@@ -65,7 +48,7 @@ def timing(ds, cache, n_images: int, k: int) -> str:
     loc.index.top_k(feats, k)
     t_ret = (time.perf_counter() - t0) / len(feats)
     t0 = time.perf_counter()
-    loc.localize_tc(q)
+    search(loc, q, "tc")
     t_tc = (time.perf_counter() - t0) / len(feats)
     threads = ex.threads if ex.backend == "onnx" else torch.get_num_threads()
     return (f"| feature extraction (EfficientNet-Lite0 on {ex.backend}, batch {ex.batch_size}, {n_images} images, "
@@ -77,42 +60,41 @@ def timing(ds, cache, n_images: int, k: int) -> str:
 
 
 def plausibility(ds, cache, trackers, k: int, seed: int) -> str:
-    from carttrack.trackers.metrics import implausible_speed_fraction
     rows = ["| video | method | frames | share of steps faster than 2 m/s |", "|---|---|---|---|"]
     refs = [ds.video(v) for v in ds.labelled_ids]
     loc = make_localizer("cnn", cache, k=k).fit(refs)
     ctx = None
     for vid in ds.blind_ids:
         video = ds.video(vid)
-        meas = loc.localize(video)
+        searched = {}
         for t in trackers:
-            if t == "tc":
-                traj = loc.localize_tc(video).best()
-            elif t == "none":
-                traj = meas.best()
-            else:
+            method = Method.from_option("cnn", t)
+            if method.search not in searched:
+                searched[method.search] = search(loc, video, method.search)
+            if method.tracks:
                 ctx = ctx or store_context("cnn", refs, cache, k, seed)
-                traj = make_tracker(t, ctx).track(meas)
-            name = "cnn" if t == "none" else f"cnn+{t}"
+            traj = make_tracker(method.tracker, ctx if method.tracks else None).track(searched[method.search])
+            name = method.name()
             rows.append(f"| {vid} | {name} | {len(traj)} | {100 * implausible_speed_fraction(traj, 2.0):.2f} % |")
     return "\n".join(rows) + "\n"
 
 
 def targets(ev, ds, cache, k: int, seed: int, trackers) -> str:
-    """Issue 3's targets, checked on this run's numbers (per video and overall)."""
-    probs = [t for t in trackers if t not in ("none", "tc")]
-    if "tc" not in trackers or not probs:
+    """The tracker issue's targets, checked on this run's numbers (per video and overall)."""
+    probs = [t for t in trackers if Method.from_option("cnn", t).tracks]
+    tc = Method.from_option("cnn", TC_OPTION).name()
+    if TC_OPTION not in trackers or not probs:
         return ""
     out = ["| tracker | video | mean pos / tc (target <= 0.6) | max pos m (target <= 3) | mean ori deg (target < 4) |",
            "|---|---|---|---|---|"]
     for t in probs:
         m = f"cnn+{t}"
         for v in ev.videos + [None]:
-            s, b = ev.stats(m, v), ev.stats("cnn+tc", v)
-            r = s["pe_mean"] / b["pe_mean"]
+            s, b = ev.stats(m, v), ev.stats(tc, v)
+            r = s.pos_mean_m / b.pos_mean_m
             out.append(f"| {t} | {'all' if v is None else v} | {r:.2f} {'ok' if r <= 0.6 else 'MISSED'} | "
-                       f"{s['pe_max']:.2f} {'ok' if s['pe_max'] <= 3 else 'MISSED'} | "
-                       f"{s['oe_mean']:.2f} {'ok' if s['oe_mean'] < 4 else 'MISSED'} |")
+                       f"{s.pos_max_m:.2f} {'ok' if s.pos_max_m <= 3 else 'MISSED'} | "
+                       f"{s.ori_mean_deg:.2f} {'ok' if s.ori_mean_deg < 4 else 'MISSED'} |")
     # speed on one ~5,000-frame sequence: videos 4 and 0, each localized against its own references
     cat = speed_sequence(ds, cache, k)
     if cat is not None:
@@ -130,49 +112,27 @@ def targets(ev, ds, cache, k: int, seed: int, trackers) -> str:
     return "\n".join(out) + "\n"
 
 
-def speed_sequence(ds, cache, k: int):
-    """The ~5,000-frame speed sequence: videos 4 then 0 (60 s apart), each localized
-    against its own references (leave-one-video-out); None without those videos."""
-    from carttrack.measurement import Measurements
-    parts = []
-    t_off = 0.0
-    for vid in [v for v in (4, 0) if v in ds.videos][:2]:
-        loc = make_localizer("cnn", cache, k=k).fit(reference_for(ds, vid))
-        m = loc.localize(ds.video(vid))
-        parts.append((m, t_off))
-        t_off += m.t_s[-1] + 60.0
-    if not parts:
-        return None
-    return Measurements(tuple(n for m, _ in parts for n in m.names), np.concatenate([m.t_s + o for m, o in parts]),
-                        np.concatenate([m.pos_m for m, _ in parts]), np.concatenate([m.heading_rad for m, _ in parts]),
-                        np.concatenate([m.score for m, _ in parts]), np.concatenate([m.valid for m, _ in parts]),
-                        source=parts[0][0].source)
-
-
 def versus_top1(ev, trackers) -> str:
     """Per video and pooled: does each tracker beat per-frame 1-NN (mean position and
     mean orientation error)? Computed from this run's numbers."""
     rows = ["| tracker | video | mean pos: tracker / 1-NN (m) | mean ori: tracker / 1-NN (deg) | beats 1-NN in pos | in ori |",
             "|---|---|---|---|---|---|"]
     for t in trackers:
-        if t in ("none", "tc"):
+        method = Method.from_option("cnn", t)
+        if not method.tracks:
             continue
         for v in [*ev.videos, None]:
-            a, b = ev.stats(f"cnn+{t}", v), ev.stats("cnn", v)
-            rows.append(f"| {t} | {'all' if v is None else v} | {a['pe_mean']:.3f} / {b['pe_mean']:.3f} | "
-                        f"{a['oe_mean']:.2f} / {b['oe_mean']:.2f} | {'yes' if a['pe_mean'] < b['pe_mean'] else 'NO'} | "
-                        f"{'yes' if a['oe_mean'] < b['oe_mean'] else 'NO'} |")
+            a, b = ev.stats(method.name(), v), ev.stats("cnn", v)
+            rows.append(f"| {t} | {'all' if v is None else v} | {a.pos_mean_m:.3f} / {b.pos_mean_m:.3f} | "
+                        f"{a.ori_mean_deg:.2f} / {b.ori_mean_deg:.2f} | "
+                        f"{'yes' if a.pos_mean_m < b.pos_mean_m else 'NO'} | "
+                        f"{'yes' if a.ori_mean_deg < b.ori_mean_deg else 'NO'} |")
     return "\n".join(rows) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "egocart")
-    ap.add_argument("--out", type=Path, default=HERE)
-    ap.add_argument("--trackers", default=",".join(TRACKER_NAMES))
-    ap.add_argument("--k", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", type=Path, default=None)
+    add_common_options(ap, HERE)
     ap.add_argument("--timing-images", type=int, default=256)
     ap.add_argument("--synthetic", action="store_true",
                     help="run on the built-in synthetic store (default size) instead of --data")
@@ -184,32 +144,33 @@ def main(argv=None) -> int:
         from carttrack.synthetic import SyntheticConfig, ensure_synthetic_store
         args.data = ensure_synthetic_store(cache, SyntheticConfig(seed=args.seed), progress=False)
         suffix = "_synthetic"
-    ds = load_dataset(args.data)
-    started = datetime.datetime.now()
+    ds = load_dataset(data_path(ap, args))
+    started = now()
     t0 = time.perf_counter()
     ev = evaluate_lovo(ds, ["cnn"], trackers, args.k, cache, args.seed, progress=False)
     t_eval = time.perf_counter() - t0
     title = "built-in synthetic store" if args.synthetic else "EgoCart"
     header = (f"# carttrack benchmark: {title}, leave-one-video-out\n\n"
-              f"- command: `python evaluation/benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+              f"- command: `{command('benchmark.py', argv)}`\n"
               f"- data: {args.data} (labelled videos {','.join(map(str, ds.labelled_ids))}; "
               f"unlabelled {','.join(map(str, ds.blind_ids))})\n"
-              f"- machine: {machine()}\n- date: {started.isoformat(timespec='seconds')}\n"
+              f"- machine: {machine()}\n- date: {started}\n"
               f"- localizer: 1-NN retrieval on EfficientNet-Lite0 global features (ONNX Runtime; the default "
               f"`{DEFAULT_INDEX}` index; top-{args.k} candidates), geometrically verified (the default of `run` and "
               "`evaluate`; `evaluation/geometry_benchmark.py` compares verification on and off); every tracker "
               "consumes the same measurements of the same frames\n"
               f"- evaluation wall time (features cached): {t_eval:.0f} s\n\n")
     out_dir = args.out / f"benchmark_artifacts{suffix}"
-    write_reports(ev, out_dir, "cnn+tc" if "tc" in trackers else None, header)
+    baseline = Method.from_option("cnn", TC_OPTION).name() if TC_OPTION in trackers else None
+    write_reports(ev, out_dir, baseline, header)
     md = header
     md += "## Errors per video and overall (all frames pooled)\n\n"
-    md += markdown_table(ev, "cnn+tc" if "tc" in trackers else None, with_fps=True)
+    md += markdown_table(ev, baseline, with_fps=True)
     md += ("\nframes/s: the tracker alone on precomputed measurements (for `cnn` and `cnn+tc`: the "
            "retrieval itself on cached features).\n")
     if args.synthetic:
-        md += ("\n## Does the tracker beat per-frame 1-NN on every labelled video? (issue 5's criterion; "
-               "the default tracker of `carttrack run` is the smoother)\n\n" + versus_top1(ev, trackers))
+        md += ("\n## Does the tracker beat per-frame 1-NN on every labelled video? (the synthetic store's "
+               "criterion; the default tracker of `carttrack run` is the smoother)\n\n" + versus_top1(ev, trackers))
     md += "\n## Table II of the paper next to ours\n\n" + paper_table_ii_markdown(ev)
     md += "\n## Table I: lower bound (optimal nearest neighbour; d = alpha*d_p[m] + (1-alpha)*d_o[rad])\n\n"
     md += lower_bound_markdown(ev)

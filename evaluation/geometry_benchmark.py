@@ -9,13 +9,12 @@ reference set (verified too where the query is). Also: the camera calibration of
 fold, the share of frames verified / refined, time per frame of local features,
 matching and RANSAC (fresh, no cache), memory and disk of the local features.
 
-usage: python evaluation/geometry_benchmark.py [--data ../shared/egocart] [--out evaluation]
+usage: python evaluation/geometry_benchmark.py [--data DIR (default $CARTTRACK_DATA)] [--out evaluation]
        [--trackers none,tc,pf,smoother,fixedlag,ukf] [--localizers cnn] [--timing-frames 300]
 """
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import sys
 import time
@@ -25,23 +24,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from carttrack.benchmarking import add_common_options, command, data_path, machine, now
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.config import VerifyConfig
+from carttrack.data import load_dataset
+from carttrack.geometry.local_features import LocalFeatureSet, SiftExtractor
+from carttrack.geometry.service import GeometricVerification
+from carttrack.geometry.verification import Verifier
+from carttrack.localizers.registry import make_localizer
+from carttrack.measurement import Measurements
+from carttrack.metrics import frame_errors
+from carttrack.protocol import evaluate_lovo, reference_for
+from carttrack.reports import markdown_table
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
-
-from benchmark import machine  # noqa: E402
-from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
-from carttrack.config import VerifyConfig  # noqa: E402
-from carttrack.data import load_dataset  # noqa: E402
-from carttrack.evaluation import frame_errors, reference_for  # noqa: E402
-from carttrack.experiment import evaluate_lovo, markdown_table  # noqa: E402
-from carttrack.geometry.local_features import LocalFeatureSet, SiftExtractor  # noqa: E402
-from carttrack.geometry.service import GeometricVerification  # noqa: E402
-from carttrack.geometry.verification import Verifier  # noqa: E402
-from carttrack.localizers.registry import make_localizer  # noqa: E402
-from carttrack.measurement import Measurements  # noqa: E402
-from carttrack.trackers import TRACKER_NAMES  # noqa: E402
-
 VIDEOS = (0, 1, 2, 4, 6)
 
 
@@ -157,20 +153,20 @@ def storage(ds, geo: GeometricVerification) -> str:
 def targets(ev, loc: str) -> str:
     v = f"{loc}+verify"
     sm, nn = ev.stats(f"{v}+smoother"), ev.stats(v)
-    worst = max(ev.stats(f"{v}+smoother", vid)["pe_max"] for vid in ev.videos)
+    worst = max(ev.stats(f"{v}+smoother", vid).pos_max_m for vid in ev.videos)
     checks = [
-        (f"{loc} + smoother mean position error <= 0.30 m", sm["pe_mean"], 0.30, "m"),
-        (f"{loc} + smoother median position error <= 0.22 m", sm["pe_median"], 0.22, "m"),
-        (f"{loc} + smoother mean orientation error <= 4.0 deg", sm["oe_mean"], 4.0, "deg"),
+        (f"{loc} + smoother mean position error <= 0.30 m", sm.pos_mean_m, 0.30, "m"),
+        (f"{loc} + smoother median position error <= 0.22 m", sm.pos_median_m, 0.22, "m"),
+        (f"{loc} + smoother mean orientation error <= 4.0 deg", sm.ori_mean_deg, 4.0, "deg"),
         (f"{loc} + smoother: no video with a frame off by > 3 m (worst max)", worst, 3.0, "m"),
-        (f"{loc}, no tracker: mean orientation error <= 6 deg", nn["oe_mean"], 6.0, "deg"),
-        (f"{loc}, no tracker: frames off by > 2 m <= 3 %", 100 * nn["frac_pe_over_2m"], 3.0, "%"),
+        (f"{loc}, no tracker: mean orientation error <= 6 deg", nn.ori_mean_deg, 6.0, "deg"),
+        (f"{loc}, no tracker: frames off by > 2 m <= 3 %", 100 * nn.frac_pos_over_2m, 3.0, "%"),
     ]
     rows = ["| target | verified | unverified (same run) | met? |", "|---|---|---|---|"]
-    unv = {0: ev.stats(f"{loc}+smoother")["pe_mean"], 1: ev.stats(f"{loc}+smoother")["pe_median"],
-           2: ev.stats(f"{loc}+smoother")["oe_mean"],
-           3: max(ev.stats(f"{loc}+smoother", vid)["pe_max"] for vid in ev.videos),
-           4: ev.stats(loc)["oe_mean"], 5: 100 * ev.stats(loc)["frac_pe_over_2m"]}
+    unv = {0: ev.stats(f"{loc}+smoother").pos_mean_m, 1: ev.stats(f"{loc}+smoother").pos_median_m,
+           2: ev.stats(f"{loc}+smoother").ori_mean_deg,
+           3: max(ev.stats(f"{loc}+smoother", vid).pos_max_m for vid in ev.videos),
+           4: ev.stats(loc).ori_mean_deg, 5: 100 * ev.stats(loc).frac_pos_over_2m}
     for i, (label, val, goal, unit) in enumerate(checks):
         met = val <= goal
         rows.append(f"| {label} | {val:.3f} {unit} | {unv[i]:.3f} {unit} | "
@@ -180,12 +176,8 @@ def targets(ev, loc: str) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "egocart")
-    ap.add_argument("--out", type=Path, default=HERE)
-    ap.add_argument("--trackers", default=",".join(TRACKER_NAMES))
+    add_common_options(ap, HERE)
     ap.add_argument("--localizers", default="cnn")
-    ap.add_argument("--k", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--timing-frames", type=int, default=300)
     ap.add_argument("--videos", default=",".join(map(str, VIDEOS)), help="held-out videos (default: all five)")
     ap.add_argument("--out-name", default="results_geometry.md")
@@ -193,17 +185,17 @@ def main(argv=None) -> int:
                     help="only the time-per-frame section (on a quiet machine), into results_geometry_timing.md")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    cache = default_cache_dir()
-    ds = load_dataset(args.data)
-    started = datetime.datetime.now()
+    cache = args.cache or default_cache_dir()
+    ds = load_dataset(data_path(ap, args))
+    started = now()
     load0 = os.getloadavg()
     geo = GeometricVerification(VerifyConfig(), cache, seed=args.seed)
-    command = f"- command: `python evaluation/geometry_benchmark.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
+    command_line = f"- command: `{command('geometry_benchmark.py', argv)}`\n"
     if args.timing_only:
         t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
-        md = ("# Geometric verification: time per frame\n\n" + command +
+        md = ("# Geometric verification: time per frame\n\n" + command_line +
               f"- machine: {machine()}; load average {load0[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end\n"
-              f"- date: {started.isoformat(timespec='seconds')}\n\n"
+              f"- date: {started}\n\n"
               f"First {args.timing_frames} frames of video 6 against its references, fresh verifier (no memo, no "
               "cache), references' local features precomputed, 1 OpenCV thread.\n\n" + t_md +
               "\nAccuracy of the top-1 verified candidate on the same frames, per setting:\n\n" + acc_md)
@@ -220,11 +212,11 @@ def main(argv=None) -> int:
     t_eval = time.perf_counter() - t0
     tm = geo.timing
     t_md, acc_md = timing(ds, geo, cache, args.k, args.timing_frames)
-    md = ("# Geometric verification of the retrieval candidates (issue 10)\n\n" + command +
+    md = ("# Geometric verification of the retrieval candidates\n\n" + command_line +
           f"- data: {args.data}; leave-one-video-out over videos {','.join(map(str, videos))}\n"
           f"- machine: {machine()}; SHARED with other jobs (load average {load0[0]:.1f} at the start, "
           f"{os.getloadavg()[0]:.1f} at the end, on 2 cores): absolute timings are inflated, compare rows of "
-          f"one table\n- date: {started.isoformat(timespec='seconds')}\n"
+          f"one table\n- date: {started}\n"
           f"- evaluation wall time: {t_eval:.0f} s (verification of {tm.get('pairs', 0):.0f} new image pairs over "
           f"{tm.get('frames', 0):.0f} frame passes, query and calibration pairs; cached pairs reused)\n"
           f"- localizers: {', '.join(locs)} (top-{args.k}); `LOC` = as retrieved, `LOC+verify` = geometrically "

@@ -9,150 +9,36 @@ constraint, ``localize_tc``; regression rows: the per-frame regression). Reports
 per-video and overall (pooled over every frame) errors, model size, index memory,
 time per frame and the CPU time of every training, and writes a markdown report.
 
-Per-fold Measurements are cached under ``CACHE/measurements`` so trackers can be fed
-from them without refitting::
-
-    from evaluation.localizers_benchmark import lovo_measurements
-    meas = lovo_measurements("triplet", dataset, cache_dir)          # {video_id: Measurements}
-    meas_tc = lovo_measurements("fisher", dataset, cache_dir, tc=True)
-    m = fold_measurements("posenet", test_video, reference_videos, cache_dir)  # any split
+Per-fold Measurements are cached under ``CACHE/measurements``
+(:class:`carttrack.protocol.FoldLocalizer` with ``persist=True``), so trackers can be fed
+from them without refitting (``evaluation/trackers_on_localizers.py``).
 """
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import json
 import logging
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from carttrack import paper  # noqa: E402
-from carttrack.cache import atomic_save_npz, atomic_write_text, default_cache_dir, load_npz, stable_hash  # noqa: E402
-from carttrack.data import Dataset, Video, load_dataset  # noqa: E402
-from carttrack.evaluation import frame_errors, lovo_folds, stats_from_errors  # noqa: E402
-from carttrack.localizers.registry import LOCALIZER_NAMES, REGRESSION_NAMES, make_localizer  # noqa: E402
-from carttrack.measurement import Measurements  # noqa: E402
-from carttrack.models import reference_key, video_key  # noqa: E402
+from carttrack import paper
+from carttrack.benchmarking import command, machine, now
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.data import Dataset, Video, load_dataset
+from carttrack.localizers.registry import LOCALIZER_NAMES, REGRESSION_NAMES
+from carttrack.metrics import ErrorStats, frame_errors
+from carttrack.paper import PAPER_NAMES, PAPER_TABLE_II
+from carttrack.protocol import FoldLocalizer, lovo_folds
 
 log = logging.getLogger("localizers_benchmark")
-
-# EgoCart (ICPR 2018) Table II, on the paper's own split: carttrack method name -> "P.E. m / O.E. deg" (means)
-PAPER_TABLE_II: dict[str, str] = {ours: f"{v[0]:.2f} m / {v[1]:.2f} deg" for ours, v in paper.TABLE_II.values()}
+HERE = Path(__file__).resolve().parent
 
 
-# --- Measurements on disk ------------------------------------------------------------
-
-def save_measurements(path: Path, m: Measurements) -> Path:
-    arrays = dict(names=np.array(m.names), t_s=m.t_s, pos_m=m.pos_m, heading_rad=m.heading_rad, score=m.score,
-                  valid=m.valid, source=np.array(m.source))
-    if m.cov is not None:
-        arrays["cov"] = m.cov
-    if m.ref_index is not None:
-        arrays["ref_index"] = m.ref_index
-    return atomic_save_npz(path, **arrays)
-
-
-def load_measurements(path: Path) -> Measurements:
-    z = load_npz(path)
-    return Measurements(tuple(str(n) for n in z["names"]), z["t_s"], z["pos_m"], z["heading_rad"], z["score"],
-                        z["valid"].astype(bool), z.get("cov"), z.get("ref_index"), str(z["source"]))
-
-
-# --- cached per-fold localization ----------------------------------------------------
-
-def modes_for(name: str) -> tuple[str, ...]:
-    """The cached measurement modes of a localizer: regression, or 1-NN and its 4 m TC variant."""
-    return ("reg",) if name in REGRESSION_NAMES else ("nn", "tc")
-
-
-def _fold_paths(name: str, loc, k: int, test: Video, reference: list[Video], cache_dir: Path) -> dict:
-    key = stable_hash({"localizer": name, "source": loc.source, "k": int(k), "v": 1})
-    folder = Path(cache_dir) / "measurements" / f"{name}-{key}"
-    stem = f"{reference_key(reference)}-{video_key(test)}"
-    return {mode: folder / f"{stem}-{mode}.npz" for mode in ("nn", "tc", "reg")} | {"info": folder / f"{stem}.json"}
-
-
-def _index_nbytes(loc) -> int:
-    idx = getattr(loc, "index", None)
-    return int(idx.nbytes) if idx is not None else 0
-
-
-def _model_nbytes(loc) -> int:
-    return int(getattr(loc, "model_nbytes", 0) or 0)
-
-
-def fold_measurements(name: str, test: Video, reference: list[Video], cache_dir: Path | None = None, k: int = 10,
-                      seed: int = 0, modes: tuple[str, ...] | None = None, progress: bool = False,
-                      **options) -> tuple[dict[str, Measurements], dict]:
-    """Measurements of ``test`` by localizer ``name`` fitted on ``reference``, for each
-    mode ("nn", "tc" for retrieval; "reg" for regression), and the fold's info (training
-    CPU time, sizes, timings). Cached; one fit serves every missing mode."""
-    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    modes = modes or modes_for(name)
-    loc = make_localizer(name, cache_dir, k=k, progress=progress, seed=seed, **options)
-    paths = _fold_paths(name, loc, k, test, reference, cache_dir)
-    out: dict[str, Measurements] = {}
-    for mode in modes:
-        if paths[mode].is_file() and paths["info"].is_file():
-            try:
-                out[mode] = load_measurements(paths[mode])
-            except (OSError, ValueError, KeyError):
-                log.warning("unreadable %s: recomputing", paths[mode])
-    info = json.loads(paths["info"].read_text()) if paths["info"].is_file() else {}
-    missing = [m for m in modes if m not in out]
-    if not missing:
-        return out, info
-    t0, w0 = time.process_time(), time.time()
-    loc.fit(reference)
-    info.update({"fit_cpu_s": time.process_time() - t0, "fit_wall_s": time.time() - w0,
-                 "train_cpu_s": float(getattr(loc, "train_cpu_s", 0.0)),
-                 "trained_now": bool(getattr(loc, "trained", False)),
-                 "model_nbytes": _model_nbytes(loc), "index_nbytes": _index_nbytes(loc),
-                 "n_reference": int(sum(len(v) for v in reference)), "n_test": len(test),
-                 "reference": [v.video_id for v in reference], "test": test.video_id, "source": loc.source})
-    for attr in ("selection", "report"):
-        obj = getattr(loc, attr, None) or getattr(getattr(loc, "posenet", None), attr, None)
-        if obj:
-            info[attr] = json.loads(json.dumps(obj, default=float))
-    cov = getattr(loc, "cov", None)
-    if cov is not None:
-        info["cov"] = np.asarray(cov).tolist()
-    for mode in missing:
-        if hasattr(loc, "clear_query_cache"):  # each mode's timing includes its query encoding
-            loc.clear_query_cache()
-        t0, w0 = time.process_time(), time.time()
-        m = loc.localize_tc(test) if mode == "tc" else loc.localize(test)
-        info[f"{mode}_cpu_s"], info[f"{mode}_wall_s"] = time.process_time() - t0, time.time() - w0
-        save_measurements(paths[mode], m)
-        out[mode] = m
-    atomic_write_text(paths["info"], json.dumps(info, indent=1, default=float))
-    return out, dict(info, _fresh=True)
-
-
-def lovo_measurements(localizer_name: str, dataset: Dataset, cache_dir: Path | None = None, k: int = 10,
-                      seed: int = 0, tc: bool = False, videos: list[int] | None = None, progress: bool = False,
-                      **options) -> dict[int, Measurements]:
-    """{video id: Measurements} of every leave-one-video-out fold (cached). ``tc``
-    selects the temporal-constraint measurements of a retrieval localizer."""
-    mode = "reg" if localizer_name in REGRESSION_NAMES else ("tc" if tc else "nn")
-    if tc and mode == "reg":
-        raise ValueError(f"{localizer_name} is a regressor: it has no temporal-constraint variant")
-    out = {}
-    for test, refs in lovo_folds(dataset, videos):
-        ms, _ = fold_measurements(localizer_name, test, refs, cache_dir, k, seed, modes_for(localizer_name),
-                                  progress, **options)
-        out[test.video_id] = ms[mode]
-    return out
+def mode_of(name: str, how: str) -> str:
+    """The row of a search: ``reg`` (a regressor's regression), ``nn`` or ``tc``."""
+    return "reg" if name in REGRESSION_NAMES else how
 
 
 # --- timing of the per-frame features ------------------------------------------------
@@ -189,25 +75,10 @@ def backbone_nbytes() -> int:
 # --- report ---------------------------------------------------------------------
 
 ROW_LABEL = {"nn": "1-NN", "tc": "1-NN + TC", "reg": "regression"}
-PAPER_NAMES = {"cnn": "1-NN CNN (EfficientNet-Lite0 here; VGG16 in the paper)", "fisher": "1-NN FISHER",
-               "triplet": "1-NN TRIPLET", "posenet": "POSENET", "posenet-nn": "1-NN POSENET",
-               "svr-triplet": "SVR TRIPLET", "svr-posenet": "SVR POSENET"}
 
 
 def _mb(b) -> str:
     return f"{b / 2 ** 20:.1f} MiB" if b >= 2 ** 20 else f"{b / 2 ** 10:.0f} KiB"
-
-
-def _machine() -> dict:
-    model = platform.processor() or ""
-    try:
-        txt = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout
-        for line in txt.splitlines():
-            if line.lower().startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return {"nproc": os.cpu_count(), "model": model, "python": platform.python_version()}
 
 
 NOTES = """## How each localizer is built (and what was decided where the issue is silent)
@@ -282,6 +153,7 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
 def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: int, out: Path | None,
                   command: str, progress: bool = False) -> dict:
     ds = load_dataset(data)
+    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=True)
     results = {}
     feature_timing: dict[str, dict] = {}
     fresh = cached = 0
@@ -292,9 +164,12 @@ def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: i
         for test, refs in lovo_folds(ds):
             print(f"[{time.strftime('%H:%M:%S')}] {name}: test video {test.video_id} "
                   f"(reference {[v.video_id for v in refs]})", flush=True)
-            ms, info = fold_measurements(name, test, refs, cache_dir, k, seed, None, progress)
+            searched = folds.localize_all(name, test, refs)
+            ms = {mode_of(name, how): f.measurements for how, f in searched.items()}
+            info = next(iter(searched.values())).info
             infos[test.video_id] = info
-            fresh, cached = (fresh + 1, cached) if info.pop("_fresh", False) else (fresh, cached + 1)
+            is_fresh = any(f.fresh for f in searched.values())
+            fresh, cached = (fresh + 1, cached) if is_fresh else (fresh, cached + 1)
             for mode, m in ms.items():
                 per_mode.setdefault(mode, {})[test.video_id] = frame_errors(m.best(), test)
             print(f"    train cpu {info.get('train_cpu_s', 0):.1f}s, fit cpu {info.get('fit_cpu_s', 0):.1f}s, "
@@ -312,17 +187,17 @@ def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: i
     return results
 
 
-def _stats_rows(errs: dict[int, tuple[np.ndarray, np.ndarray]]):
-    rows = {vid: stats_from_errors(pe, oe) for vid, (pe, oe) in sorted(errs.items())}
+def _stats_rows(errs: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
+    rows = {vid: ErrorStats.from_errors(pe, oe) for vid, (pe, oe) in sorted(errs.items())}
     pe = np.concatenate([e[0] for e in errs.values()])
     oe = np.concatenate([e[1] for e in errs.values()])
-    rows["all"] = stats_from_errors(pe, oe)
+    rows["all"] = ErrorStats.from_errors(pe, oe)
     return rows
 
 
-def _fmt_stats(s: dict) -> str:
-    return (f"{s['pe_mean']:.2f} | {s['pe_median']:.2f} | {s['oe_mean']:.1f} | {s['oe_median']:.1f} | "
-            f"{s['pe_p95']:.2f} | {s['pe_max']:.1f} | {100 * s['frac_pe_over_2m']:.1f}")
+def _fmt_stats(s: ErrorStats) -> str:
+    return (f"{s.pos_mean_m:.2f} | {s.pos_median_m:.2f} | {s.ori_mean_deg:.1f} | {s.ori_median_deg:.1f} | "
+            f"{s.pos_p95_m:.2f} | {s.pos_max_m:.1f} | {100 * s.frac_pos_over_2m:.1f}")
 
 
 def _fold_wall_min(results: dict) -> float:
@@ -335,13 +210,11 @@ def _fold_wall_min(results: dict) -> float:
 
 def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, seed: int,
            folds: tuple[int, int] = (0, 0)) -> str:
-    mach = _machine()
     bb = backbone_nbytes() if any(n != "fisher" for n in results) else 0
     L = ["# Localizers: leave-one-video-out on EgoCart", "",
          f"- command: `{command}`",
-         f"- machine: {mach['nproc']} CPU cores (`nproc`), {mach['model']} (`lscpu` model name), "
-         f"Python {mach['python']}; shared with other jobs, run under `nice`",
-         f"- date: {_dt.datetime.now().astimezone().strftime('%Y-%m-%d %H:%M %Z')}",
+         f"- machine: {machine()}; shared with other jobs, run under `nice`",
+         f"- date: {now()}",
          f"- data: {ds.root} - labelled videos {ds.labelled_ids} "
          f"({', '.join(f'{v}: {len(ds.video(v))}' for v in ds.labelled_ids)} frames); each video localized "
          "against the other four; nothing of the test video is used for fitting",
@@ -369,7 +242,7 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
     for name, r in results.items():
         for mode, errs in r["errors"].items():
             for vid, s in _stats_rows(errs).items():
-                L.append(f"| {name} | {ROW_LABEL[mode]} | {vid} | {s['frames']} | {_fmt_stats(s)} |")
+                L.append(f"| {name} | {ROW_LABEL[mode]} | {vid} | {s.frames} | {_fmt_stats(s)} |")
     L += ["", "## Cost", "",
           "Training CPU time is process CPU seconds (all threads) of each fold's training on the 2-core "
           "machine, as recorded when the model was first trained (models are cached and reused). "
@@ -432,14 +305,14 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", type=Path, default=Path("/work/shared/egocart"))
+    ap.add_argument("--data", type=Path, default=None, help="EgoCart-style dataset folder (default: $CARTTRACK_DATA)")
     ap.add_argument("--localizers", default=",".join(LOCALIZER_NAMES),
                     help=f"comma-separated, from {', '.join(LOCALIZER_NAMES)}")
     ap.add_argument("--cache", type=Path, default=None, help="cache folder (default: $CARTTRACK_CACHE or the "
                     "user cache)")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=ROOT / "evaluation" / "results_localizers.md")
+    ap.add_argument("--out", type=Path, default=HERE / "results_localizers.md")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
@@ -450,8 +323,13 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown localizer(s) {', '.join(bad)}; choose from {', '.join(LOCALIZER_NAMES)}")
     cache = a.cache or default_cache_dir()
-    cmd = "python evaluation/localizers_benchmark.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, cmd.strip(), a.progress)
+    if a.data is None:
+        import os
+        from carttrack.benchmarking import DATA_ENV
+        if not os.environ.get(DATA_ENV):
+            ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
+        a.data = Path(os.environ[DATA_ENV])
+    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, command("localizers_benchmark.py", argv), a.progress)
     return 0
 
 

@@ -43,17 +43,15 @@ from typing import Callable
 
 import numpy as np
 
+from carttrack.benchmarking import DATA_ENV, machine
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.data import load_dataset
+from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb
+from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index
+from carttrack.metrics import ErrorStats, position_error_m
+from carttrack.protocol import lovo_folds, reference_for
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-from benchmark import machine  # noqa: E402
-
-from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
-from carttrack.data import load_dataset  # noqa: E402
-from carttrack.evaluation import lovo_folds, reference_for, stats_from_errors  # noqa: E402
-from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb  # noqa: E402
-from carttrack.localizers.retrieval import DEFAULT_INDEX, build_index  # noqa: E402
-from carttrack.pose import position_error_m  # noqa: E402
 
 SECTIONS = ("index", "index-tracker", "layout", "stages", "run", "first")
 ARTIFACTS = HERE / "speed_artifacts"
@@ -99,9 +97,9 @@ def index_section(ds, cache: Path, variants, k: int) -> str:
         # bytes per 13,000 frames: the per-frame part scaled, the fixed part (PCA, codebooks) once
         per_frame = (nbytes[0] - nbytes[1]) / (n_ref[0] - n_ref[1]) if n_ref[0] != n_ref[1] else nbytes[0] / n_ref[0]
         fixed = nbytes[0] - per_frame * n_ref[0]
-        rows.append((name, stats_from_errors(pe, np.zeros_like(pe)), per_frame, fixed,
+        rows.append((name, ErrorStats.from_errors(pe, np.zeros_like(pe)), per_frame, fixed,
                      (fixed + per_frame * FRAMES_PER_STORE) / 1e6, fit_s / len(nbytes), 1e3 * search_s / n_q))
-    base = rows[0][1]["pe_mean"] if rows and rows[0][0] == "exact" else None
+    base = rows[0][1].pos_mean_m if rows and rows[0][0] == "exact" else None
     out = [f"Leave-one-video-out over videos {','.join(map(str, ds.labelled_ids))} (cnn, no tracker, top-1 "
            f"of a top-{k} search); the index of each fold is fitted on that fold's reference videos only. "
            f"Size: bytes per reference frame (codes + pose), fixed bytes (PCA mean and components, PQ "
@@ -111,11 +109,11 @@ def index_section(ds, cache: Path, variants, k: int) -> str:
            f"MB per {FRAMES_PER_STORE:,} frames | fit s/fold | search ms/frame | targets |",
            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, s, pf, fx, mb, fit, srch in rows:
-        loss = (s["pe_mean"] / base - 1) if base else float("nan")
+        loss = (s.pos_mean_m / base - 1) if base else float("nan")
         ok = "size ok" if mb <= 16 else "size MISSED"
         ok += ", accuracy ok" if loss <= 0.05 else ", accuracy MISSED"
-        out.append(f"| {name}{' (default)' if name == DEFAULT_INDEX else ''} | {s['pe_mean']:.3f} | "
-                   f"{s['pe_median']:.3f} | {s['pe_p95']:.3f} | {100 * s['frac_pe_over_2m']:.2f} % | "
+        out.append(f"| {name}{' (default)' if name == DEFAULT_INDEX else ''} | {s.pos_mean_m:.3f} | "
+                   f"{s.pos_median_m:.3f} | {s.pos_p95_m:.3f} | {100 * s.frac_pos_over_2m:.2f} % | "
                    f"{100 * loss:+.1f} % | {pf:.0f} | {fx:,.0f} | {mb:.1f} | {fit:.2f} | {srch:.3f} | {ok} |")
     out.append("\nPer video: mean / median position error (m)\n")
     vids = list(ds.labelled_ids)
@@ -131,7 +129,7 @@ def index_tracker_section(ds, cache: Path, variants, tracker: str, k: int, seed:
     """The same leave-one-video-out with ``tracker`` on top: every retrieval of a fold
     (the query's and its calibration pairs') uses the index variant."""
     import carttrack.localizers.retrieval as retrieval
-    from carttrack.experiment import evaluate_lovo
+    from carttrack.protocol import evaluate_lovo
     default = retrieval.DEFAULT_INDEX
     res = {}
     try:
@@ -151,8 +149,8 @@ def index_tracker_section(ds, cache: Path, variants, tracker: str, k: int, seed:
            "|---|---|" + "---|" * len(vids) + "---|"]
     for name, (ev, secs) in res.items():
         a = ev.stats(m)
-        out.append(f"| {name} | {a['pe_mean']:.3f} / {a['pe_median']:.3f} / {a['oe_mean']:.2f} | " + " | ".join(
-            f"{ev.stats(m, v)['pe_mean']:.3f} / {ev.stats(m, v)['pe_median']:.3f}" for v in vids) + f" | {secs:.0f} |")
+        out.append(f"| {name} | {a.pos_mean_m:.3f} / {a.pos_median_m:.3f} / {a.ori_mean_deg:.2f} | " + " | ".join(
+            f"{ev.stats(m, v).pos_mean_m:.3f} / {ev.stats(m, v).pos_median_m:.3f}" for v in vids) + f" | {secs:.0f} |")
     return "\n".join(out) + "\n"
 
 
@@ -288,7 +286,7 @@ def _ret_default(ctx):
 
 @stage("calibration pairs (each reference video against the others), per query frame")
 def _calibration(ctx):
-    from carttrack.pipeline import calibration_pairs
+    from carttrack.protocol import calibration_pairs
     first, _ = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])  # may fit and cache PCAs
     secs, pairs = _timed(calibration_pairs, "cnn", ctx["refs"], ctx["cache"], ctx["k"])
     ctx["pairs"] = pairs
@@ -423,7 +421,8 @@ def assemble() -> str:
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "egocart")
+    ap.add_argument("--data", type=Path, default=Path(os.environ[DATA_ENV]) if os.environ.get(DATA_ENV) else None,
+                    help=f"EgoCart-style dataset folder (default: ${DATA_ENV})")
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--sections", default=",".join(SECTIONS))
     ap.add_argument("--video", type=int, default=4)
@@ -436,6 +435,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
     args = ap.parse_args(argv)
     cache = args.cache or default_cache_dir()
+    if args.data is None:
+        ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
     ds = load_dataset(args.data)
     for s in [x for x in args.sections.split(",") if x]:
         if s not in SECTIONS:

@@ -12,7 +12,7 @@
 3. Accuracy: the error tables of two ``benchmark.py`` results files (``--accuracy
    BEFORE AFTER``, and ``--synthetic-accuracy BEFORE AFTER``) side by side.
 
-usage: python evaluation/tracker_speed.py [--data ../shared/egocart] [--baseline DIR]
+usage: python evaluation/tracker_speed.py [--data DIR (default $CARTTRACK_DATA)] [--baseline DIR]
        [--repeats 3] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
        [--accuracy BEFORE.md AFTER.md] [--synthetic-accuracy BEFORE.md AFTER.md]
        [--out evaluation/results_tracker_speed.md]
@@ -30,12 +30,11 @@ import tempfile
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(HERE))
+from carttrack.benchmarking import DATA_ENV, machine, speed_sequence
+from carttrack.cache import atomic_write_text, default_cache_dir
 
-from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent  # the checkout under test (its trackers run in child processes, see SPEED_CHILD)
 
 TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
 
@@ -200,7 +199,8 @@ def _commit(root: Path) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "egocart")
+    ap.add_argument("--data", type=Path, default=Path(os.environ[DATA_ENV]) if os.environ.get(DATA_ENV) else None,
+                    help=f"EgoCart-style dataset folder (default: ${DATA_ENV})")
     ap.add_argument("--baseline", type=Path, default=None, help="another carttrack checkout to compare with")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--lengths", default="10000,100000,250000")
@@ -214,7 +214,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     trackers = [t for t in args.trackers.split(",") if t]
     skip = set(args.skip.split(","))
-    from benchmark import machine, speed_sequence
     started = datetime.datetime.now(datetime.timezone.utc)
     load0 = os.getloadavg()
     md = (f"# Tracker speed, long sequences and accuracy\n\n"
@@ -225,7 +224,9 @@ def main(argv=None) -> int:
           f"- trackers single-threaded (OMP_NUM_THREADS=1), each run in its own process\n\n")
     if "speed" not in skip:
         from carttrack.data import load_dataset
-        from carttrack.pipeline import store_context
+        from carttrack.protocol import store_context
+        if args.data is None:
+            ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
         ds = load_dataset(args.data)
         cache = default_cache_dir()
         meas = speed_sequence(ds, cache, 10)

@@ -7,28 +7,24 @@ for the trained localizers it would mean 4 extra trainings per fold, so by defau
 they run with the trackers' documented default scales (``--calibrate-all`` to pay
 for it). Models and features come from the cache the localizer benchmark filled.
 
-usage: python evaluation/trackers_on_localizers.py [--data ../shared/egocart]
+usage: python evaluation/trackers_on_localizers.py [--data DIR (default $CARTTRACK_DATA)]
        [--localizers cnn,fisher,...] [--trackers none,tc,pf,smoother] [--calibrate-all]
 """
 from __future__ import annotations
 
 import argparse
-import datetime
 import sys
 import time
 from pathlib import Path
 
+from carttrack.benchmarking import add_common_options, command, data_path, machine, now
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.data import load_dataset
+from carttrack.paper import PAPER_NAMES, PAPER_TABLE_II
+from carttrack.protocol import FoldLocalizer, evaluate_lovo
+from carttrack.reports import markdown_table
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-from benchmark import machine  # noqa: E402
-from localizers_benchmark import PAPER_NAMES, PAPER_TABLE_II, fold_measurements, modes_for  # noqa: E402
-
-from carttrack.cache import atomic_write_text, default_cache_dir  # noqa: E402
-from carttrack.data import load_dataset  # noqa: E402
-from carttrack.experiment import FoldLocalization, evaluate_lovo, markdown_table  # noqa: E402
-from carttrack.localizers.registry import REGRESSION_NAMES  # noqa: E402
-
 
 PAPER_NOTE = ("The paper's column stays empty: EgoCart (ICPR 2018) Table II could not be looked up with the "
               "search tools available to this project (only the front matter of E. Spera's PhD thesis was "
@@ -39,21 +35,16 @@ PAPER_NOTE = ("The paper's column stays empty: EgoCart (ICPR 2018) Table II coul
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=HERE.parent.parent / "shared" / "egocart")
+    add_common_options(ap, HERE / "results_trackers_on_localizers.md", default_trackers="none,tc,pf,smoother")
     ap.add_argument("--localizers", default="cnn,fisher,triplet,posenet-nn,posenet,svr-triplet,svr-posenet")
-    ap.add_argument("--trackers", default="none,tc,pf,smoother")
-    ap.add_argument("--k", type=int, default=10)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--calibrate-all", action="store_true")
-    ap.add_argument("--out", type=Path, default=HERE / "results_trackers_on_localizers.md")
     args = ap.parse_args(argv)
-    ds = load_dataset(args.data)
+    ds = load_dataset(data_path(ap, args))
     cache = args.cache or default_cache_dir()
     trackers = args.trackers.split(",")
     md = (f"# Every tracker on every localizer (EgoCart, leave-one-video-out)\n\n"
-          f"- command: `python evaluation/trackers_on_localizers.py {' '.join(argv if argv is not None else sys.argv[1:])}`\n"
-          f"- machine: {machine()}\n- date: {datetime.datetime.now().isoformat(timespec='seconds')}\n"
+          f"- command: `{command('trackers_on_localizers.py', argv)}`\n"
+          f"- machine: {machine()}\n- date: {now()}\n"
           f"- trackers calibrated from the reference videos: cnn{' and all others' if args.calibrate_all else ''}; "
           f"{'' if args.calibrate_all else 'the others use the default measurement scales of configs/*.toml'}\n"
           "- frames/s: the tracker alone on precomputed measurements (for a localizer row and a tc row: the "
@@ -62,12 +53,7 @@ def main(argv=None) -> int:
           "- measurements: the per-fold cache of `evaluation/localizers_benchmark.py` (same frames, same "
           "candidates as results_localizers.md)\n\n")
 
-    def cached_fold(lname, video, refs, with_tc):
-        modes = modes_for(lname)
-        ms, info = fold_measurements(lname, video, refs, cache, args.k, args.seed, modes)
-        mode = modes[0]
-        return FoldLocalization(ms[mode], float(info[f"{mode}_wall_s"]), ms.get("tc"),
-                                float(info.get("tc_wall_s", 0.0)))
+    folds = FoldLocalizer(cache, args.k, args.seed, persist=True)
 
     summary = ["## One table: every localizer, its temporal-constraint variant and every tracker "
                "(all frames of the 5 folds pooled)\n",
@@ -76,19 +62,18 @@ def main(argv=None) -> int:
     sections = ""
     for loc in args.localizers.split(","):
         t0 = time.perf_counter()
-        # the 4 m constraint restricts a retrieval search: a regressor has none
-        trk = [t for t in trackers if not (t == "tc" and loc in REGRESSION_NAMES)]
-        ev = evaluate_lovo(ds, [loc], trk, args.k, cache, args.seed,
-                           calibrate=True if args.calibrate_all else None, localize_fold=cached_fold)
+        # tc on a regressor is skipped (and listed) by evaluate_lovo
+        ev = evaluate_lovo(ds, [loc], trackers, args.k, cache, args.seed,
+                           calibrate=True if args.calibrate_all else None, fold_localizer=folds)
         print(f"{loc}: {time.perf_counter() - t0:.0f} s", flush=True)
         sections += f"## {loc}: per video\n\n" + markdown_table(ev, f"{loc}+tc" if f"{loc}+tc" in ev.methods else None,
                                                              with_fps=True) + "\n"
         for m in ev.methods:
             st = ev.stats(m)
-            paper = PAPER_TABLE_II.get(loc, {}).get(m, "n/a (not found)")
-            summary.append(f"| {PAPER_NAMES.get(loc, loc) if m == loc else ''} | `{m}` | {st['pe_mean']:.3f} | "
-                           f"{st['pe_median']:.3f} | {st['oe_mean']:.2f} | {st['oe_median']:.2f} | "
-                           f"{st['frac_pe_over_2m']:.2%} | {paper} |")
+            paper = PAPER_TABLE_II.get(m, "n/a (not found)")
+            summary.append(f"| {PAPER_NAMES.get(loc, loc) if m == loc else ''} | `{m}` | {st.pos_mean_m:.3f} | "
+                           f"{st.pos_median_m:.3f} | {st.ori_mean_deg:.2f} | {st.ori_median_deg:.2f} | "
+                           f"{st.frac_pos_over_2m:.2%} | {paper} |")
         atomic_write_text(args.out, md + "\n".join(summary) + "\n\n" + sections)
     md += "\n".join(summary) + "\n\n" + PAPER_NOTE + "\n\n" + sections
     atomic_write_text(args.out, md)

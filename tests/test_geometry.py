@@ -302,7 +302,7 @@ def test_cli_verification_on_by_default_and_off_with_flag(tmp_path, tiny_dataset
 
 def test_evaluate_compares_verified_and_not_in_one_run(tmp_path, tiny_dataset):
     from carttrack.data import load_dataset
-    from carttrack.experiment import evaluate_lovo
+    from carttrack.protocol import evaluate_lovo
     ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "pf"], k=3, cache_dir=tmp_path / "c",
                        videos=[1], verify="both")
     assert set(ev.methods) == {"cnn", "cnn+pf", "cnn+verify", "cnn+verify+pf"}

@@ -201,20 +201,20 @@ class _FakeLocalization:
     def __init__(self):
         self.calls = []
 
-    def __call__(self, lname, video, refs, with_tc):
-        from carttrack.experiment import FoldLocalization
+    def localize_all(self, lname, video, refs, searches):
         from carttrack.measurement import Measurements
-        self.calls.append((lname, video.video_id, with_tc))
+        from carttrack.protocol import FoldLocalization
+        self.calls.append((lname, video.video_id, tuple(searches)))
         n = len(video)
         m = Measurements(tuple(video.names), video.t_s.copy(), video.pos_m[:, None, :].copy(),
                          video.heading_rad[:, None].copy(), np.ones((n, 1)), np.ones((n, 1), bool),
                          np.tile(np.diag([0.1, 0.1, 0.05]), (n, 1, 1, 1)), None, f"fake:{lname}")
-        return FoldLocalization(m, 0.01, m if with_tc else None, 0.01)
+        return {how: FoldLocalization(m, 0.01) for how in searches}
 
 
 @pytest.fixture
 def record_contexts(monkeypatch):
-    import carttrack.experiment as ex
+    import carttrack.protocol as ex
     seen = []
 
     def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False, geometry=None):
@@ -227,14 +227,14 @@ def record_contexts(monkeypatch):
 
 
 def test_tc_on_a_regressor_is_skipped_up_front_and_said(tiny_dataset, record_contexts):
-    from carttrack.experiment import evaluate_lovo
+    from carttrack.protocol import evaluate_lovo
     fake = _FakeLocalization()
-    ev = evaluate_lovo(load_dataset(tiny_dataset), ["posenet", "cnn"], ["none", "tc", "ukf"], localize_fold=fake,
+    ev = evaluate_lovo(load_dataset(tiny_dataset), ["posenet", "cnn"], ["none", "tc", "ukf"], fold_localizer=fake,
                        videos=[1], verify=False)
     assert ev.methods == ["posenet", "posenet+ukf", "cnn", "cnn+tc", "cnn+ukf"]
     assert ev.skipped == ["posenet+tc: skipped, tc (the 4 m temporal constraint) searches a retrieval index; "
                           "posenet is a regressor"]
-    assert ("posenet", 1, False) in fake.calls and ("cnn", 1, True) in fake.calls
+    assert ("posenet", 1, ("nn",)) in fake.calls and ("cnn", 1, ("nn", "tc")) in fake.calls
     # 12: one calibration policy, the same as run's, stated
     assert record_contexts == [("posenet", False), ("cnn", True)]
     assert any("trackers on posenet: the config's default measurement scales" in n for n in ev.notes)
@@ -248,7 +248,7 @@ def test_run_refuses_tc_on_a_regressor_before_training(tmp_path, tiny_dataset, c
 
 
 def test_run_states_its_calibration_policy(tmp_path, tiny_dataset, capsys):
-    from carttrack.experiment import calibrates, calibration_note
+    from carttrack.methods import calibrates, calibration_note
     assert calibrates("cnn") and not calibrates("posenet") and not calibrates("svr-posenet")
     assert calibrates("posenet", True) and not calibrates("cnn", False)
     assert main(["run", "1", "--data", str(tiny_dataset), "--tracker", "ukf", "--out", str(tmp_path / "t.csv"),
@@ -257,18 +257,18 @@ def test_run_states_its_calibration_policy(tmp_path, tiny_dataset, capsys):
 
 
 def test_config_dir_fixedlag_reads_smoother_toml(tmp_path, tiny_dataset, record_contexts):
-    from carttrack.experiment import evaluate_lovo, tracker_config_path
+    from carttrack.protocol import evaluate_lovo, tracker_config_path
     (tmp_path / "smoother.toml").write_text("[fixedlag]\nlag_s = 1.5\n")
     assert tracker_config_path(tmp_path, "fixedlag") == tmp_path / "smoother.toml"
     assert tracker_config_path(tmp_path, "pf") is None and tracker_config_path(None, "pf") is None
-    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag", "pf"], localize_fold=_FakeLocalization(),
+    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag", "pf"], fold_localizer=_FakeLocalization(),
                        videos=[2], config_dir=tmp_path, verify=False)
     assert f"fixedlag: config {tmp_path / 'smoother.toml'}" in ev.notes
     assert f"pf: defaults (no pf.toml in {tmp_path})" in ev.notes
     (tmp_path / "smoother.toml").write_text("[fixedlag]\nlag_s = nan\n")
     fake = _FakeLocalization()
     with pytest.raises(ConfigError, match="fixedlag.lag_s"):
-        evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag"], localize_fold=fake, config_dir=tmp_path, verify=False)
+        evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["fixedlag"], fold_localizer=fake, config_dir=tmp_path, verify=False)
     assert fake.calls == []  # before any fold
 
 
@@ -366,12 +366,13 @@ def test_k_above_top_k_is_not_silently_cut(tmp_path, tiny_dataset, capsys, caplo
 
 def test_lowerbound_and_evaluate_show_the_papers_tables(tmp_path, tiny_dataset, capsys, record_contexts):
     from carttrack import paper
-    from carttrack.experiment import evaluate_lovo, write_reports
+    from carttrack.protocol import evaluate_lovo
+    from carttrack.reports import write_reports
     assert main(["lowerbound", "--data", str(tiny_dataset)]) == 0
     out = capsys.readouterr().out
     assert "d_o[rad]" in out and "paper mean pos" in out and paper.SPLIT_NOTE in out
     assert "17.31" in out  # the paper's alpha = 0.9 orientation error
-    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "tc"], localize_fold=_FakeLocalization(), verify=False)
+    ev = evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "tc"], fold_localizer=_FakeLocalization(), verify=False)
     md = write_reports(ev, tmp_path / "r", "cnn+tc", plots=False)["markdown"].read_text()
     assert "Table I" in md and "Table II of the paper" in md and paper.SPLIT_NOTE in md
     assert "| 1-NN VGG16 | 0.72 | 7.32 | 0.28 | 3.11 | cnn | 0.000 |" in md  # ours beside the paper's row

@@ -4,8 +4,10 @@ import numpy as np
 import pytest
 
 from carttrack.errors import DataError
-from carttrack.io import read_predictions, read_trajectory, write_trajectory
-from carttrack.measurement import Trajectory
+from carttrack.cache import atomic_save_npz
+from carttrack.io import (load_measurements, read_predictions, read_trajectory, save_measurements,
+                          write_trajectory)
+from carttrack.measurement import Measurements, Trajectory
 
 
 def _traj(n=5, cov=True):
@@ -84,3 +86,45 @@ def test_write_is_atomic(tmp_path, monkeypatch):
         write_trajectory(p, _traj())
     assert p.read_text() == "old\n"
     assert [q.name for q in tmp_path.iterdir()] == ["t.csv"]
+
+
+def _meas(cov: bool, ref: bool) -> Measurements:
+    rng = np.random.default_rng(3)
+    n, k = 4, 3
+    valid = np.ones((n, k), bool)
+    valid[1, 2] = False
+    return Measurements(tuple(f"2L{i:06d}.jpg" for i in range(n)), np.arange(n) / 3.0, rng.normal(size=(n, k, 2)),
+                        rng.uniform(-math.pi, math.pi, (n, k)), rng.uniform(size=(n, k)), valid,
+                        np.tile(np.diag([0.1, 0.2, 0.03]), (n, k, 1, 1)) if cov else None,
+                        rng.integers(0, 99, (n, k)) if ref else None, "retrieval:x")
+
+
+@pytest.mark.parametrize("cov,ref", [(False, True), (True, False)])
+def test_measurements_file_round_trip_is_exact(tmp_path, cov, ref):
+    m = _meas(cov, ref)
+    back = load_measurements(save_measurements(tmp_path / "m.npz", m))
+    assert back.names == m.names and back.source == m.source
+    for f in ("t_s", "pos_m", "heading_rad", "score", "valid", "cov", "ref_index"):
+        a, b = getattr(m, f), getattr(back, f)
+        assert (a is None and b is None) or (np.array_equal(a, b) and a.dtype == b.dtype), f
+
+
+def test_measurements_file_reader_is_strict(tmp_path):
+    m = _meas(False, False)
+    arrays = dict(names=np.array(m.names), t_s=m.t_s, pos_m=m.pos_m, heading_rad=m.heading_rad, score=m.score,
+                  valid=m.valid, source=np.array(m.source))
+    with pytest.raises(DataError, match="does not exist"):
+        load_measurements(tmp_path / "none.npz")
+    atomic_save_npz(tmp_path / "a.npz", **{k: v for k, v in arrays.items() if k != "score"})
+    with pytest.raises(DataError, match="a.npz.*missing array.*score"):
+        load_measurements(tmp_path / "a.npz")
+    atomic_save_npz(tmp_path / "b.npz", **arrays, extra=np.zeros(1))
+    with pytest.raises(DataError, match="unknown array.*extra"):
+        load_measurements(tmp_path / "b.npz")
+    atomic_save_npz(tmp_path / "c.npz", **{**arrays, "t_s": m.t_s[:2]})
+    with pytest.raises(DataError, match="c.npz.*inconsistent.*t_s"):
+        load_measurements(tmp_path / "c.npz")
+    raw = save_measurements(tmp_path / "d.npz", m).read_bytes()
+    (tmp_path / "d.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(DataError, match="d.npz.*not a readable measurements file"):
+        load_measurements(tmp_path / "d.npz")

@@ -217,7 +217,7 @@ def test_svr_arrays_match_sklearn():
 
 
 def test_calibrated_cov_recovers_gaussian():
-    from carttrack.models import calibrate_cov
+    from carttrack.localizers.training import calibrate_cov
     rng = np.random.default_rng(0)
     C = np.array([[1.0, 0.3, 0.0], [0.3, 0.5, 0.0], [0.0, 0.0, 0.04]])
     r = rng.multivariate_normal(np.zeros(3), C, size=4000)
@@ -248,7 +248,7 @@ def test_triplet_finetune_last_block_smoke(videos, tmp_path):
 
     from carttrack.features import EfficientNetLite0
     from carttrack.localizers.triplet import TripletLocalizer
-    from carttrack.models import EffnetStageInput, last_stage_module
+    from carttrack.localizers.training import EffnetStageInput, last_stage_module
     small = [Video(v.video_id, v.names[:6], v.frame[:6], v.image_paths[:6], v.pos_m[:6], v.heading_rad[:6])
              for v in videos]
     base = EfficientNetLite0()
@@ -266,25 +266,33 @@ def test_triplet_finetune_last_block_smoke(videos, tmp_path):
     _check_retrieval(loc.localize(small[3]), small[3], 2)
 
 
-def test_benchmark_measurement_cache(videos, tmp_path):
-    """evaluation/localizers_benchmark.py: Measurements round-trip and the per-fold cache."""
-    import importlib.util
-    path = Path(__file__).resolve().parents[1] / "evaluation" / "localizers_benchmark.py"
-    spec = importlib.util.spec_from_file_location("localizers_benchmark", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_fold_localizer_persists_and_reuses_fold_measurements(videos, tmp_path):
+    """FoldLocalizer(persist=True): one fit serves both searches, the second instance reads
+    them from CACHE/measurements (no fit: a localizer that cannot fit still answers)."""
+    from carttrack.protocol import FoldLocalizer
     small = [Video(v.video_id, v.names[:5], v.frame[:5], v.image_paths[:5], v.pos_m[:5], v.heading_rad[:5])
              for v in videos]
-    ms, info = bench.fold_measurements("cnn", small[3], small[:3], tmp_path, k=3)
-    assert set(ms) == {"nn", "tc"} and info["_fresh"] and info["n_test"] == 5
-    again, info2 = bench.fold_measurements("cnn", small[3], small[:3], tmp_path, k=3)
-    assert "_fresh" not in info2
-    for mode in ("nn", "tc"):
-        a, b = ms[mode], again[mode]
+    ms = FoldLocalizer(tmp_path, k=3, persist=True).localize_all("cnn", small[3], small[:3])
+    assert set(ms) == {"nn", "tc"} and all(f.fresh for f in ms.values()) and ms["nn"].info["n_test"] == 5
+    assert len(list((tmp_path / "measurements").glob("cnn-*/*.npz"))) == 2
+    again = FoldLocalizer(tmp_path, k=3, persist=True)
+    again._new = lambda name, real=again._new: _NoFit(real(name))
+    back = again.localize_all("cnn", small[3], small[:3])
+    for how in ("nn", "tc"):
+        a, b = ms[how].measurements, back[how].measurements
+        assert not back[how].fresh and back[how].seconds == ms[how].seconds
         assert a.names == b.names and a.source == b.source and b.cov is None
         assert np.array_equal(a.pos_m, b.pos_m) and np.array_equal(a.valid, b.valid)
         assert np.array_equal(a.ref_index, b.ref_index)
-    m = Measurements(("a", "b"), np.array([0.0, 1.0]), np.zeros((2, 1, 2)), np.zeros((2, 1)), np.ones((2, 1)),
-                     np.ones((2, 1), bool), np.tile(np.eye(3), (2, 1, 1, 1)), None, "regression:x")
-    back = bench.load_measurements(bench.save_measurements(tmp_path / "m.npz", m))
-    assert np.array_equal(back.cov, m.cov) and back.ref_index is None and back.source == "regression:x"
+
+
+class _NoFit:
+    def __init__(self, loc):
+        self._loc = loc
+
+    def __getattr__(self, name):
+        if name == "fit":
+            raise AssertionError("refitted although the fold's measurements are on disk")
+        return getattr(self._loc, name)
+
+

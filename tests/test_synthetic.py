@@ -252,7 +252,7 @@ def test_small_videos_overlap():
 
 
 def test_default_videos_cover_the_store():
-    from carttrack.pose import lower_bound_errors
+    from carttrack.metrics import lower_bound_errors
 
     cfg = S.SyntheticConfig()
     vids = _by_video(S.store_poses(cfg))

@@ -12,7 +12,7 @@ from carttrack.config import config_hash, load_config
 from carttrack.measurement import Measurements, Trajectory
 from carttrack.trackers import TRACKER_NAMES, StoreContext, make_tracker
 from carttrack.trackers.map_prior import MapPrior
-from carttrack.trackers.metrics import implausible_speed_fraction, with_plausibility
+from carttrack.metrics import implausible_speed_fraction
 from carttrack.trackers.simulate import (calibration_pairs, make_store, simulate_measurements,
                                          simulate_trajectory)
 
@@ -50,9 +50,9 @@ def noisy(store):
 # --- interface --------------------------------------------------------------------------------
 
 def test_tracker_names():
-    assert set(TRACKERS) | {"none", "tc"} == set(TRACKER_NAMES)
-    with pytest.raises(ValueError, match="pipeline"):
-        make_tracker("tc", None)
+    assert set(TRACKERS) | {"none"} == set(TRACKER_NAMES)
+    with pytest.raises(ValueError, match="unknown tracker"):
+        make_tracker("tc", None)  # the temporal constraint is a search (carttrack.methods), not a tracker
     with pytest.raises(ValueError, match="unknown tracker"):
         make_tracker("kalman", None)
     assert make_tracker("none").name == "none"
@@ -314,17 +314,6 @@ def test_map_prior(store):
 
 
 # --- plausibility -----------------------------------------------------------------------------
-
-def test_implausible_speed_fraction():
-    t = np.array([0.0, 1.0, 2.0, 2.0, 3.0])
-    pos = np.array([[0, 0], [1, 0], [4, 0], [9, 0], [9.5, 0]], float)
-    traj = Trajectory(tuple("abcde"), t, pos, np.zeros(5))
-    # pairs with dt > 0: 1 m/s, 3 m/s, (dt = 0 skipped), 0.5 m/s -> 1 of 3 too fast
-    assert implausible_speed_fraction(traj) == pytest.approx(1 / 3)
-    assert implausible_speed_fraction(traj, max_speed_mps=5.0) == 0.0
-    assert with_plausibility(traj).extra["implausible_speed_fraction"] == pytest.approx(1 / 3)
-    assert implausible_speed_fraction(Trajectory(("a",), np.zeros(1), np.zeros((1, 2)), np.zeros(1))) == 0.0
-
 
 def test_trackers_are_plausible_where_top1_is_not(store, ctx):
     rng = np.random.default_rng(13)

@@ -43,7 +43,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import DataError
 from ..features import IMAGE_SIZE_WH, FeatureStore
-from ..models import ModelCache, reference_key
+from .training import ModelCache, reference_key
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)

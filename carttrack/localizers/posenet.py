@@ -35,9 +35,9 @@ from ..data import Video
 from ..errors import ConfigError
 from ..features import FeatureStore
 from ..measurement import Measurements
-from ..models import (ModelCache, calibrate_cov, labels_xyuv, pick_validation, reference_key,
+from .training import (ModelCache, calibrate_cov, labels_xyuv, pick_validation, reference_key,
                       regression_measurements, residuals, seed_everything, state_dict_nbytes, xyuv_to_pose)
-from ..pose import orientation_error_deg, position_error_m
+from ..metrics import orientation_error_deg, position_error_m
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)

@@ -35,7 +35,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import ConfigError
 from ..measurement import Measurements
-from ..models import ModelCache, calibrate_cov, labels_xyuv, reference_key, regression_measurements, residuals, \
+from .training import ModelCache, calibrate_cov, labels_xyuv, reference_key, regression_measurements, residuals, \
     xyuv_to_pose
 
 log = logging.getLogger(__name__)

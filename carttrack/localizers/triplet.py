@@ -19,7 +19,7 @@ trained with a triplet margin loss on the fold's reference videos only:
 
 ``finetune_last_block=True`` also fine-tunes EfficientNet-Lite0's last stage (block
 15 + head conv, BatchNorm statistics frozen) on cached stage inputs (see
-:class:`carttrack.models.EffnetStageInput`); it is much slower on a CPU.
+:class:`carttrack.localizers.training.EffnetStageInput`); it is much slower on a CPU.
 
 Everything is seeded; the trained weights are cached under ``CACHE/models``.
 """
@@ -35,7 +35,7 @@ from ..angles import angle_diff_rad
 from ..cache import stable_hash
 from ..data import Video
 from ..features import FeatureStore
-from ..models import ModelCache, reference_key, seed_everything, state_dict_nbytes
+from .training import ModelCache, reference_key, seed_everything, state_dict_nbytes
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)
@@ -294,7 +294,7 @@ class TripletLocalizer(RetrievalSearch):
         self.progress = progress
         self.stage_store = stage_store
         if self.cfg.finetune_last_block and stage_store is None:
-            from ..models import EffnetStageInput
+            from .training import EffnetStageInput
             self.stage_store = FeatureStore(EffnetStageInput(), store.cache_dir, progress)
         self.net: _Net | None = None
         self.index: RetrievalIndex | None = None
@@ -326,7 +326,7 @@ class TripletLocalizer(RetrievalSearch):
     def _make_net(self, in_dim: int) -> _Net:
         stage = None
         if self.cfg.finetune_last_block:
-            from ..models import last_stage_module
+            from .training import last_stage_module
             stage = last_stage_module()
         return _Net(in_dim if stage is None else 1280, self.cfg, stage)
 
@@ -367,7 +367,7 @@ class TripletLocalizer(RetrievalSearch):
         """Feature provider for SVR: (validation-model embed, final-model embed, training
         videos, validation video); the validation model is trained without the
         validation video (the last reference video by default)."""
-        from ..models import pick_validation
+        from .training import pick_validation
         train_v, val_v = pick_validation(reference, val_video)
         val_model = TripletLocalizer(self.store, self.k, self.name, self.seed, self.models.cache_dir,
                                      self.progress, self.stage_store, **asdict(self.cfg)).fit_model(train_v)

@@ -44,12 +44,12 @@ class TopOneTracker:
         return measurements.best()
 
 
-TRACKER_NAMES = ("none", "tc", "pf", "smoother", "fixedlag", "ukf")
+TRACKER_NAMES = ("none", "pf", "smoother", "fixedlag", "ukf")
 
 
 def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
-    """Build a tracker by name. ``tc`` (the 4 m temporal constraint) is not a tracker over
-    measurements but a constrained search; the pipeline runs it through the localizer.
+    """Build a tracker by name (the 4 m temporal constraint is a search of the localizer,
+    not a tracker: see :mod:`carttrack.methods`).
 
     * ``pf``: online particle filter (:mod:`carttrack.trackers.pf`);
     * ``smoother``: offline gtsam Pose2 smoother initialised from the particle filter
@@ -64,9 +64,6 @@ def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
     """
     if name == "none":
         return TopOneTracker()
-    if name == "tc":
-        raise ValueError("tracker 'tc' is the localizer's temporal-constraint search; run it through the "
-                         "pipeline (localizer.localize_tc), not make_tracker")
     if name not in TRACKER_NAMES:
         raise ValueError(f"unknown tracker {name!r}; choose from {', '.join(TRACKER_NAMES)}")
     from ..config import MapConfig, load_config

@@ -1,4 +1,6 @@
-"""3-DOF pose maths: errors, the paper's Eq. (1) distance and its lower-bound analysis.
+"""Error metrics: per-frame pose errors, their statistics (:class:`ErrorStats`), the
+paper's Eq. (1) distance and its lower-bound analysis (Table I), and the plausibility of
+a trajectory without ground truth (implied speeds).
 
 Conventions: positions ``pos_m`` are (x, y) in metres on the floor plane, headings
 ``heading_rad`` in radians (see :mod:`carttrack.angles`).
@@ -16,33 +18,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .angles import angle_diff_rad, heading_from_uv, wrap_rad
+from .angles import angle_diff_rad
+from .data import Video
+from .errors import DataError
+from .measurement import Trajectory
 
 ALPHAS = tuple(round(0.1 * i, 1) for i in range(11))
-
-
-@dataclass(frozen=True)
-class Pose2D:
-    """A 3-DOF cart pose on the floor plane."""
-
-    x_m: float
-    y_m: float
-    heading_rad: float
-
-    def __post_init__(self):
-        object.__setattr__(self, "heading_rad", float(wrap_rad(self.heading_rad)))
-
-    @property
-    def pos_m(self) -> np.ndarray:
-        return np.array([self.x_m, self.y_m])
-
-    @property
-    def uv(self) -> tuple[float, float]:
-        return float(np.cos(self.heading_rad)), float(np.sin(self.heading_rad))
-
-    @classmethod
-    def from_uv(cls, x_m: float, y_m: float, u: float, v: float) -> "Pose2D":
-        return cls(float(x_m), float(y_m), float(heading_from_uv(u, v)))
+FAR_M = 2.0  # ErrorStats.frac_pos_over_2m counts frames whose position error exceeds this
 
 
 def position_error_m(pos_a_m, pos_b_m) -> np.ndarray:
@@ -110,3 +92,63 @@ def lower_bound_rows(errors: dict[float, tuple[np.ndarray, np.ndarray]]) -> list
 def lower_bound(query_pos_m, query_heading_rad, ref_pos_m, ref_heading_rad, alphas=ALPHAS) -> list[LowerBoundRow]:
     """Table I for one query set: see :func:`lower_bound_errors`."""
     return lower_bound_rows(lower_bound_errors(query_pos_m, query_heading_rad, ref_pos_m, ref_heading_rad, alphas))
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Error statistics of a set of frames: position errors in metres, orientation errors
+    in degrees; ``frac_pos_over_2m`` the share of frames more than :data:`FAR_M` off."""
+
+    frames: int
+    pos_mean_m: float
+    pos_median_m: float
+    pos_p95_m: float
+    pos_max_m: float
+    ori_mean_deg: float
+    ori_median_deg: float
+    frac_pos_over_2m: float
+
+    @classmethod
+    def from_errors(cls, pos_err_m: np.ndarray, ori_err_deg: np.ndarray) -> "ErrorStats":
+        pe, oe = np.asarray(pos_err_m, float), np.asarray(ori_err_deg, float)
+        return cls(int(len(pe)), float(pe.mean()), float(np.median(pe)), float(np.percentile(pe, 95)),
+                   float(pe.max()), float(oe.mean()), float(np.median(oe)), float(np.mean(pe > FAR_M)))
+
+    def summary(self) -> str:
+        """One line for the console."""
+        return (f"frames={self.frames} pos err mean={self.pos_mean_m:.3f} m median={self.pos_median_m:.3f} m "
+                f"p95={self.pos_p95_m:.3f} m max={self.pos_max_m:.3f} m | ori err mean={self.ori_mean_deg:.2f} deg "
+                f"median={self.ori_median_deg:.2f} deg | >2 m: {100 * self.frac_pos_over_2m:.2f}%")
+
+
+def frame_errors(traj: Trajectory, video: Video) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame position (m) and orientation (deg) errors; frames matched by name."""
+    if not video.labelled:
+        raise DataError(f"video {video.video_id}", "has no labels to evaluate against")
+    if list(traj.names) != list(video.names):
+        raise ValueError("trajectory frames differ from the video's frames")
+    return (position_error_m(traj.pos_m, video.pos_m),
+            orientation_error_deg(traj.heading_rad, video.heading_rad))
+
+
+def error_stats(traj: Trajectory, video: Video) -> ErrorStats:
+    return ErrorStats.from_errors(*frame_errors(traj, video))
+
+
+def implied_speeds_mps(traj: Trajectory) -> np.ndarray:
+    """Speed implied by each consecutive frame pair with dt > 0 (m/s)."""
+    t = np.asarray(traj.t_s, float)
+    if len(t) < 2:
+        return np.zeros(0)
+    dt = np.diff(t)
+    d = np.hypot(*np.diff(np.asarray(traj.pos_m, float), axis=0).T)
+    ok = dt > 0
+    return d[ok] / dt[ok]
+
+
+def implausible_speed_fraction(traj: Trajectory, max_speed_mps: float = 2.0) -> float:
+    """Share of consecutive frame pairs (dt > 0) whose implied speed exceeds
+    ``max_speed_mps`` (a pushed cart rarely passes 1.5 m/s); 0.0 with fewer than two
+    such pairs' worth of frames."""
+    s = implied_speeds_mps(traj)
+    return float(np.mean(s > max_speed_mps)) if len(s) else 0.0

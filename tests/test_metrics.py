@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from carttrack.angles import angle_diff_rad, circular_mean_rad, wrap_rad
-from carttrack.pose import (Pose2D, eq1_distance, lower_bound, orientation_error_deg, position_error_m)
+from carttrack.measurement import Trajectory
+from carttrack.metrics import (ErrorStats, eq1_distance, implausible_speed_fraction, lower_bound,
+                               orientation_error_deg, position_error_m)
 
 
 def test_wrap_and_diff():
@@ -25,10 +27,22 @@ def test_errors_closed_form():
     assert orientation_error_deg(0.0, math.pi) == pytest.approx(180.0)
 
 
-def test_pose_from_uv():
-    p = Pose2D.from_uv(1.0, 2.0, 0.0, 1.0)
-    assert p.heading_rad == pytest.approx(math.pi / 2)
-    np.testing.assert_allclose(p.uv, (0.0, 1.0), atol=1e-12)
+def test_error_stats_closed_form():
+    s = ErrorStats.from_errors(np.array([0.0, 1.0, 3.0, 4.0]), np.array([1.0, 2.0, 3.0, 10.0]))
+    assert s.frames == 4 and s.pos_mean_m == 2.0 and s.pos_median_m == 2.0 and s.pos_max_m == 4.0
+    assert s.pos_p95_m == pytest.approx(3.85) and s.ori_mean_deg == 4.0 and s.ori_median_deg == 2.5
+    assert s.frac_pos_over_2m == 0.5  # 3 m and 4 m; exactly 2 m would not count
+    assert "pos err mean=2.000 m" in s.summary() and ">2 m: 50.00%" in s.summary()
+
+
+def test_implausible_speed_fraction():
+    t = np.array([0.0, 1.0, 2.0, 2.0, 3.0])
+    pos = np.array([[0, 0], [1, 0], [4, 0], [9, 0], [9.5, 0]], float)
+    traj = Trajectory(tuple("abcde"), t, pos, np.zeros(5))
+    # pairs with dt > 0: 1 m/s, 3 m/s, (dt = 0 skipped), 0.5 m/s -> 1 of 3 too fast
+    assert implausible_speed_fraction(traj) == pytest.approx(1 / 3)
+    assert implausible_speed_fraction(traj, max_speed_mps=5.0) == 0.0
+    assert implausible_speed_fraction(Trajectory(("a",), np.zeros(1), np.zeros((1, 2)), np.zeros(1))) == 0.0
 
 
 def test_eq1_distance():

@@ -1,4 +1,4 @@
-"""Shared plumbing of the trained localizers: model cache, seeding, regression outputs.
+"""Training utilities of the trained localizers: model cache, seeding, regression outputs.
 
 Trained artifacts live under ``CACHE/models/<kind>-<params hash>/<reference key>.<ext>``:
 ``params`` is every training parameter (and the parameters of the input features),
@@ -18,10 +18,10 @@ from typing import Callable
 
 import numpy as np
 
-from .angles import angle_diff_rad, heading_from_uv
-from .cache import atomic_save_npz, atomic_write_bytes, hash_files, load_npz, stable_hash
-from .data import Video
-from .measurement import Measurements
+from ..angles import angle_diff_rad, heading_from_uv
+from ..cache import atomic_save_npz, atomic_write_bytes, hash_files, load_npz, stable_hash
+from ..data import Video
+from ..measurement import Measurements
 
 log = logging.getLogger(__name__)
 
@@ -198,7 +198,7 @@ class EffnetStageInput:
     name = "effnet-lite0-stage-in"
 
     def __init__(self, base=None, batch_size: int = 32):
-        from .features import EfficientNetLite0
+        from ..features import EfficientNetLite0
         self.base = base if base is not None else EfficientNetLite0(batch_size=batch_size)
         self.shape: tuple[int, int, int] | None = None
 
@@ -222,7 +222,7 @@ class EffnetStageInput:
     def extract(self, image_paths, names=None, progress=False) -> np.ndarray:
         from tqdm.auto import tqdm
 
-        from .features import read_image_rgb
+        from ..features import read_image_rgb
         names = list(names) if names is not None else [Path(p).name for p in image_paths]
         out = None
         bs = self.base.batch_size
@@ -249,7 +249,7 @@ def last_stage_module(base=None):
     import torch
     from torch import nn
 
-    from .features import EfficientNetLite0
+    from ..features import EfficientNetLite0
     base = base if base is not None else EfficientNetLite0()
     m = base.model()
 

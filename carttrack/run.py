@@ -1,0 +1,56 @@
+"""One video end to end (``carttrack run``): localize it against the other labelled
+videos, verify the retrieval candidates geometrically (on by default for the retrieval
+localizers), then track it."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from .data import Dataset, Video
+from .localizers.registry import make_localizer
+from .measurement import Measurements, Trajectory
+from .methods import Method, calibrates, search, verify_default
+from .protocol import make_geometry, reference_for, store_context
+from .trackers import make_tracker
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    video: Video
+    measurements: Measurements
+    trajectory: Trajectory
+    reference: list[Video]
+
+
+def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: str = "none", k: int = 10,
+              cache_dir: Path | None = None, seed: int = 0, config_path: Path | None = None,
+              progress: bool = False, verify: bool | None = None, verify_config: Path | None = None) -> RunResult:
+    """``tracker``: a ``--tracker`` option (a tracker name, or ``tc``: the temporal-constraint
+    search, see :mod:`carttrack.methods`); ``verify``: geometric verification of the
+    candidates (None: on for the retrieval localizers); ``verify_config``: its TOML
+    (default: the ``VerifyConfig`` defaults, mirrored by ``configs/verify.toml``)."""
+    method = Method.from_option(localizer, tracker)
+    video = dataset.video(video_id)
+    reference = reference_for(dataset, video_id)
+    geometry = make_geometry(cache_dir, verify_config, progress, seed) if verify_default(localizer, verify) else None
+    loc = make_localizer(localizer, cache_dir, k=k, progress=progress, seed=seed)
+    loc.fit(reference)
+    meas = search(loc, video, method.search)
+    if geometry is not None:
+        meas = geometry.verify(meas, video, reference)
+    ctx = None
+    if method.tracks:
+        # calibration pairs refit the localizer on every sub-reference set: cheap for the
+        # retrieval CNN (cached features), hours for the trained localizers, which therefore
+        # run the trackers with their config's default measurement scales
+        calibrate = calibrates(localizer)
+        if not calibrate:
+            log.warning("tracker %s on localizer %s: default measurement scales (no calibration refits)",
+                        tracker, localizer)
+        ctx = store_context(localizer, reference, cache_dir, k, seed, config_path, calibrate=calibrate,
+                            progress=progress, geometry=geometry)
+    traj = make_tracker(method.tracker, ctx).track(meas)
+    return RunResult(video, meas, traj, reference)
