@@ -38,7 +38,9 @@ from .errors import DataError
 
 log = logging.getLogger(__name__)
 
-FRAME_RATE_HZ = 60.0
+FRAME_RATE_HZ = 60.0       # the clock of the frame numbers: t = frame / FRAME_RATE_HZ seconds
+FRAME_STEP = 20            # EgoCart keeps every 20th frame of that clock (3 fps)
+IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX = 256, 144   # the size of the EgoCart frames
 NAME_RE = re.compile(r"^(?:(\d+)([LR]))?(\d+)\.(jpg|jpeg|png)$", re.IGNORECASE)
 UNIT_TOL = 0.05  # |(u, v)| or |q| may differ from 1 by at most this much
 
@@ -70,6 +72,12 @@ def name_problem(name: str) -> str | None:
     if m.group(1) is not None and int(m.group(1)) > VIDEO_MAX:
         return f"video number of {short_repr(name)} is out of range (0..{VIDEO_MAX})"
     return None
+
+
+def frame_name(video: int, frame: int) -> str:
+    """The EgoCart image name of a frame: ``{frame:06d}.jpg`` for video 0, else
+    ``{video}L{frame:06d}.jpg`` (the inverse of :func:`parse_name`)."""
+    return f"{frame:06d}.jpg" if video == 0 else f"{video}L{frame:06d}.jpg"
 
 
 def short_repr(s: str, n: int = 60) -> str:
@@ -370,8 +378,3 @@ def load_dataset(root: str | Path, lists: list[str | Path] | None = None, check_
             v.zone = np.array(zones, dtype=np.int64) if all(z is not None for z in zones) else None
         videos[vid] = v
     return Dataset(root, videos)
-
-
-def image_line(video: Video, index: int) -> str:
-    """Where a frame came from, for error messages."""
-    return video.names[index]

@@ -8,14 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
+from carttrack.data import FRAME_STEP, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, frame_name
+
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "egocart"
 
 
-def frame_name(video: int, frame: int) -> str:
-    return f"{frame:06d}.jpg" if video == 0 else f"{video}L{frame:06d}.jpg"
-
-
-def write_image(path: Path, seed: int, h: int = 144, w: int = 256) -> None:
+def write_image(path: Path, seed: int, h: int = IMAGE_HEIGHT_PX, w: int = IMAGE_WIDTH_PX) -> None:
     rng = np.random.default_rng(seed)
     img = (rng.random((h // 8, w // 8, 3)) * 255).astype(np.uint8)
     cv2.imwrite(str(path), cv2.resize(img, (w, h), interpolation=cv2.INTER_NEAREST))
@@ -28,7 +26,7 @@ def make_dataset(root: Path, videos=(0, 1, 2), blind=(3,), frames: int = 12, see
     lab, bl = [], []
     for vid in list(videos) + list(blind):
         for i in range(frames):
-            f = 20 * (i + 1) + (200 if i >= frames // 2 else 0)  # a time gap in the middle
+            f = FRAME_STEP * (i + 1) + (10 * FRAME_STEP if i >= frames // 2 else 0)  # a time gap in the middle
             name = frame_name(vid, f)
             s = (i * 7919 + seed) % 100003
             write_image(root / "images" / name, s)

@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 
 from carttrack import synthetic as S
+from carttrack.synthetic.render import _Store, _store
+from carttrack.synthetic.tours import _poses_cached
 
 SMALL = S.SyntheticConfig(size="small", seed=0)
 NAME_V0 = re.compile(r"^(\d{6})\.jpg$")
@@ -143,8 +145,8 @@ def test_images_decode(store):
 
 
 def test_deterministic(store, tmp_path):
-    S._store.cache_clear()
-    S._poses_cached.cache_clear()
+    _store.cache_clear()
+    _poses_cached.cache_clear()
     other = S.generate_store(tmp_path / "again", SMALL, progress=False)
     for f in ("training_list.csv", "testing_list_blind.csv"):
         assert (store / f).read_bytes() == (other / f).read_bytes(), f
@@ -361,7 +363,7 @@ def test_generate_replaces_existing(tmp_path, monkeypatch):
 
 def test_generate_is_atomic_on_crash(tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = S._Store.render
+    real = _Store.render
 
     def flaky(self, *a, **k):
         calls["n"] += 1
@@ -369,7 +371,7 @@ def test_generate_is_atomic_on_crash(tmp_path, monkeypatch):
             raise RuntimeError("crash in the middle")
         return real(self, *a, **k)
 
-    monkeypatch.setattr(S._Store, "render", flaky)
+    monkeypatch.setattr(_Store, "render", flaky)
     out = tmp_path / "crashy"
     with pytest.raises(RuntimeError):
         S.generate_store(out, SMALL, progress=False)
