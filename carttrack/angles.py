@@ -26,12 +26,6 @@ def heading_from_uv(u, v):
     return np.arctan2(np.asarray(v, dtype=float), np.asarray(u, dtype=float))
 
 
-def uv_from_heading(heading_rad):
-    """Unit vector (u, v) of a heading, as two arrays."""
-    h = np.asarray(heading_rad, dtype=float)
-    return np.cos(h), np.sin(h)
-
-
 def circular_mean_rad(angles_rad, weights=None, axis=None):
     """Weighted circular mean of angles (rad)."""
     a = np.asarray(angles_rad, dtype=float)
@@ -39,22 +33,3 @@ def circular_mean_rad(angles_rad, weights=None, axis=None):
     s = np.sum(w * np.sin(a), axis=axis)
     c = np.sum(w * np.cos(a), axis=axis)
     return np.arctan2(s, c)
-
-
-def circular_std_rad(angles_rad, weights=None, axis=None):
-    """Circular standard deviation sqrt(-2 ln R) of angles (rad)."""
-    a = np.asarray(angles_rad, dtype=float)
-    w = np.ones_like(a) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), a.shape)
-    tot = np.sum(w, axis=axis)
-    s = np.sum(w * np.sin(a), axis=axis) / tot
-    c = np.sum(w * np.cos(a), axis=axis) / tot
-    r = np.clip(np.hypot(s, c), 1e-12, 1.0)
-    return np.sqrt(-2.0 * np.log(r))
-
-
-def deg(angle_rad):
-    return np.degrees(angle_rad)
-
-
-def rad(angle_deg):
-    return np.radians(angle_deg)

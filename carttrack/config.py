@@ -450,10 +450,6 @@ def load_config(tracker: str, path: str | Path | None = None):
     return parse_config(tracker, data, path)
 
 
-def config_dict(cfg) -> dict:
-    return asdict(cfg)
-
-
 def config_hash(cfg) -> str:
     """Short stable hash of every setting (independent of how the config was loaded)."""
     return stable_hash({"class": type(cfg).__name__, **asdict(cfg)})[:12]

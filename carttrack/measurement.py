@@ -40,16 +40,6 @@ from .odometry import Odometry
 
 
 @dataclass(frozen=True)
-class FrameCandidates:
-    name: str
-    t_s: float
-    pos_m: np.ndarray        # (k, 2)
-    heading_rad: np.ndarray  # (k,)
-    score: np.ndarray        # (k,)
-    cov: np.ndarray | None   # (k, 3, 3)
-
-
-@dataclass(frozen=True)
 class GeometricEvidence:
     """What the images say about each candidate beyond appearance (all arrays over the
     same (N, K) candidates as the :class:`Measurements` that holds them).
@@ -121,11 +111,6 @@ class Measurements:
     @property
     def k(self) -> int:
         return self.pos_m.shape[1]
-
-    def frame(self, i: int) -> FrameCandidates:
-        m = self.valid[i]
-        return FrameCandidates(self.names[i], float(self.t_s[i]), self.pos_m[i, m], self.heading_rad[i, m],
-                               self.score[i, m], None if self.cov is None else self.cov[i, m])
 
     def top(self, k: int) -> "Measurements":
         k = min(k, self.k)

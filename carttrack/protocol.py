@@ -24,7 +24,7 @@ from .data import Dataset, Video
 from .errors import DataError
 from .io import load_measurements, save_measurements
 from .localizers.registry import REGRESSION_NAMES, make_localizer
-from .localizers.training import reference_key, video_key
+from .localizers.training import VideoKeys
 from .measurement import Measurements, Trajectory
 from .methods import Method, calibrates, calibration_note, search, verify_default
 from .metrics import ErrorStats, frame_errors, lower_bound_errors
@@ -99,6 +99,7 @@ class FoldLocalizer:
         self._fold = None   # (localizer, video id, reference ids) of the results below
         self._results: dict[str, FoldLocalization] = {}
         self._fitted = None
+        self._keys = VideoKeys()
 
     def _new(self, name: str):
         return make_localizer(name, self.cache_dir, k=self.k, progress=self.progress, seed=self.seed, **self.options)
@@ -106,7 +107,7 @@ class FoldLocalizer:
     def _paths(self, name: str, loc, video: Video, refs: list[Video]) -> dict[str, Path]:
         key = stable_hash({"localizer": name, "source": loc.source, "k": self.k, "v": 1})
         folder = self.cache_dir / "measurements" / f"{name}-{key}"
-        stem = f"{reference_key(refs)}-{video_key(video)}"
+        stem = f"{self._keys.reference_key(refs)}-{self._keys.video_key(video)}"
         return {m: folder / f"{stem}-{m}.npz" for m in ("nn", "tc", "reg")} | {"info": folder / f"{stem}.json"}
 
     def localize(self, name: str, video: Video, refs: list[Video], how: str = "nn") -> FoldLocalization:

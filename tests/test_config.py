@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import re
+import typing
 
 import numpy as np
 import pytest
@@ -29,6 +32,60 @@ def test_every_key_of_the_shipped_file_is_commented(name):
     for ln in lines:
         if "=" in ln and not ln.lstrip().startswith("#"):
             assert "#" in ln, f"{name}.toml: key without a comment: {ln!r}"
+
+
+def _field_comments(cls) -> dict[str, str]:
+    """The comment of every field in config.py (``name: type = default  # comment`` and its
+    continuation lines): the one source of the key documentation."""
+    out, last = {}, None
+    for ln in inspect.getsource(cls).splitlines():
+        m = re.match(r"^\s+(\w+): [^=]+=.*?#\s?(.*)$", ln)
+        if m:
+            last = m.group(1)
+            out[last] = m.group(2).strip()
+            continue
+        m = re.match(r"^\s+#\s?(.*)$", ln)
+        if m and last:
+            out[last] += " " + m.group(1).strip()
+            continue
+        last = None
+    return out
+
+
+def _toml_comments(path) -> dict[tuple[str, str], str]:
+    out, sec, last = {}, None, None
+    for ln in path.read_text().splitlines():
+        m = re.match(r"^\[(\w+)\]", ln)
+        if m:
+            sec, last = m.group(1), None
+            continue
+        m = re.match(r"^(\w+)\s*=.*?#\s?(.*)$", ln)
+        if m:
+            last = (sec, m.group(1))
+            out[last] = m.group(2).strip()
+            continue
+        m = re.match(r"^\s+#\s?(.*)$", ln)
+        if m and last:
+            out[last] += " " + m.group(1).strip()
+            continue
+        last = None
+    return out
+
+
+@pytest.mark.parametrize("name", ["pf", "smoother", "ukf", "verify"])
+def test_shipped_file_documents_every_key_as_config_py_does(name):
+    """config.py's field comments are the one source: every shipped TOML carries the same
+    comment for every key of every section (edit config.py, then the TOML lines named here)."""
+    cls = CONFIG_CLASSES[name]
+    hints = typing.get_type_hints(cls)
+    shipped = _toml_comments(default_config_path(name))
+    expected = {(sec.name, key): doc for sec in dataclasses.fields(cls)
+                for key, doc in _field_comments(hints[sec.name]).items()}
+    every_key = {(s.name, f.name) for s in dataclasses.fields(cls) for f in dataclasses.fields(hints[s.name])}
+    assert set(expected) == every_key, f"keys without a comment in config.py: {every_key - set(expected)}"
+    for key, doc in expected.items():
+        assert shipped.get(key) == doc, f"{name}.toml [{key[0]}] {key[1]}: comment differs from config.py"
+    assert set(shipped) == set(expected)
 
 
 def test_defaults_without_a_file():

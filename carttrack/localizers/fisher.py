@@ -43,7 +43,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import DataError
 from ..features import IMAGE_SIZE_WH, FeatureStore
-from .training import ModelCache, reference_key
+from .training import ModelCache
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)
@@ -317,7 +317,7 @@ class FisherLocalizer(RetrievalSearch):
         for v in reference:
             if not v.labelled:
                 raise ValueError(f"reference video {v.video_id} has no labels")
-        path = self.models.path("fisher", self.train_params(), reference_key(reference), "npz")
+        path = self.models.path("fisher", self.train_params(), self.models.reference_key(reference), "npz")
         z = self.models.load_npz(path)
         self.trained = z is None
         if z is None:

@@ -35,7 +35,7 @@ from ..data import Video
 from ..errors import ConfigError
 from ..features import FeatureStore
 from ..measurement import Measurements
-from .training import (ModelCache, calibrate_cov, labels_xyuv, pick_validation, reference_key,
+from .training import (ModelCache, calibrate_cov, labels_xyuv, pick_validation,
                       regression_measurements, residuals, seed_everything, state_dict_nbytes, xyuv_to_pose)
 from ..metrics import orientation_error_deg, position_error_m
 from .retrieval import RetrievalIndex, RetrievalSearch
@@ -189,7 +189,7 @@ class PoseNetLocalizer:
                 raise ValueError(f"reference video {v.video_id} has no labels")
         train_v, val_v = pick_validation(reference, self.val_video)
         params = self.train_params()
-        path = self.models.path("posenet", params, reference_key(reference), "pt")
+        path = self.models.path("posenet", params, self.models.reference_key(reference), "pt")
         blob = self.models.load_torch(path)
         self.trained = blob is None
         if blob is None:

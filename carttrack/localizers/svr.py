@@ -35,7 +35,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import ConfigError
 from ..measurement import Measurements
-from .training import ModelCache, calibrate_cov, labels_xyuv, reference_key, regression_measurements, residuals, \
+from .training import ModelCache, calibrate_cov, labels_xyuv, regression_measurements, residuals, \
     xyuv_to_pose
 
 log = logging.getLogger(__name__)
@@ -179,7 +179,7 @@ class SVRLocalizer:
                 raise ValueError(f"reference video {v.video_id} has no labels")
         val_feat, feat, train_v, val_v = self.provider.fit_split(reference)
         self._features = feat
-        path = self.models.path("svr", self.train_params(), reference_key(reference), "npz")
+        path = self.models.path("svr", self.train_params(), self.models.reference_key(reference), "npz")
         z = self.models.load_npz(path)
         self.trained = z is None or self.provider.trained
         if z is None:

@@ -25,33 +25,36 @@ from ..measurement import Measurements
 
 log = logging.getLogger(__name__)
 
-_VIDEO_HASH_MEMO: dict[tuple, str] = {}
+class VideoKeys:
+    """Cache keys of videos and reference sets. The hash of a video's images is
+    remembered by this object (on the paths, sizes and mtimes of its images), so one
+    owner (a :class:`ModelCache`, a fold localizer) re-reads every image once."""
 
+    def __init__(self):
+        self._image_hashes: dict[tuple, str] = {}
 
-def video_key(video: Video) -> str:
-    """Hash of one video's images (names and bytes) and labels; memoised per process
-    on (paths, sizes, mtimes) so repeated fits do not re-read every image."""
-    stamp = []
-    for p in video.image_paths:
-        try:
-            st = os.stat(p)
-            stamp.append((str(p), st.st_size, st.st_mtime_ns))
-        except OSError:
-            stamp.append((str(p), -1, -1))
-    memo = (tuple(video.names), tuple(stamp))
-    h = _VIDEO_HASH_MEMO.get(memo)
-    if h is None:
-        h = hash_files(video.image_paths, video.names)
-        _VIDEO_HASH_MEMO[memo] = h
-    labels = None
-    if video.labelled:
-        labels = stable_hash([np.round(video.pos_m, 6).tolist(), np.round(video.heading_rad, 6).tolist()])
-    return stable_hash({"video": int(video.video_id), "images": h, "labels": labels})
+    def video_key(self, video: Video) -> str:
+        """Hash of one video's images (names and bytes) and labels."""
+        stamp = []
+        for p in video.image_paths:
+            try:
+                st = os.stat(p)
+                stamp.append((str(p), st.st_size, st.st_mtime_ns))
+            except OSError:
+                stamp.append((str(p), -1, -1))
+        memo = (tuple(video.names), tuple(stamp))
+        h = self._image_hashes.get(memo)
+        if h is None:
+            h = hash_files(video.image_paths, video.names)
+            self._image_hashes[memo] = h
+        labels = None
+        if video.labelled:
+            labels = stable_hash([np.round(video.pos_m, 6).tolist(), np.round(video.heading_rad, 6).tolist()])
+        return stable_hash({"video": int(video.video_id), "images": h, "labels": labels})
 
-
-def reference_key(videos: list[Video]) -> str:
-    """Key of a reference set: order-sensitive (it fixes the training order)."""
-    return stable_hash([video_key(v) for v in videos])
+    def reference_key(self, videos: list[Video]) -> str:
+        """Key of a reference set: order-sensitive (it fixes the training order)."""
+        return stable_hash([self.video_key(v) for v in videos])
 
 
 class ModelCache:
@@ -59,6 +62,10 @@ class ModelCache:
 
     def __init__(self, cache_dir: Path | None):
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self.keys = VideoKeys()
+
+    def reference_key(self, videos: list[Video]) -> str:
+        return self.keys.reference_key(videos)
 
     def path(self, kind: str, params: dict, ref_key: str, ext: str) -> Path | None:
         if self.cache_dir is None:

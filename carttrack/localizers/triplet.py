@@ -35,7 +35,7 @@ from ..angles import angle_diff_rad
 from ..cache import stable_hash
 from ..data import Video
 from ..features import FeatureStore
-from .training import ModelCache, reference_key, seed_everything, state_dict_nbytes
+from .training import ModelCache, seed_everything, state_dict_nbytes
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)
@@ -338,7 +338,7 @@ class TripletLocalizer(RetrievalSearch):
         base = [self.store.video_features(v) for v in reference]
         ins = [self._inputs(v) for v in reference] if self.cfg.finetune_last_block else base
         self.net = self._make_net(base[0].shape[1])
-        path = self.models.path("triplet", self.train_params(), reference_key(reference), "pt")
+        path = self.models.path("triplet", self.train_params(), self.models.reference_key(reference), "pt")
         blob = self.models.load_torch(path)
         self.trained = blob is None
         if blob is None:
