@@ -67,6 +67,15 @@ def _check_retrieval(m: Measurements, video: Video, k: int):
     assert np.all(np.diff(m.score, axis=1) <= 1e-6)
 
 
+def _check_accuracy(m: Measurements, video: Video, refs: list[Video], share: float = 0.5):
+    """The rank-0 estimates beat guessing the reference set's mean position: their mean
+    position error is at most ``share`` of that guess's."""
+    from carttrack.metrics import frame_errors
+    pe, _ = frame_errors(m.best(), video)
+    guess = np.hypot(*(video.pos_m - np.concatenate([r.pos_m for r in refs]).mean(0)).T).mean()
+    assert pe.mean() <= share * guess, (m.source, pe.mean(), guess)
+
+
 def _check_regression(m: Measurements, video: Video):
     assert m.k == 1 and m.cov.shape == (len(video), 1, 3, 3)
     assert np.all(np.linalg.eigvalsh(m.cov[0, 0]) > 0)
@@ -118,6 +127,7 @@ def test_dense_sift_grid_and_fisher_localizer(videos, tmp_path, monkeypatch):
     assert loc.index.features.dtype == np.float16 and loc.index.features.shape[1] == 2 * 4 * 10 == loc.dim
     _check_retrieval(loc.localize(videos[3]), videos[3], 3)
     _check_retrieval(loc.localize_tc(videos[3]), videos[3], 3)
+    _check_accuracy(loc.localize(videos[3]), videos[3], videos[:3])
     # second fit: PCA + GMM come from the cache
     monkeypatch.setattr(fmod.FisherLocalizer, "_fit_pca_gmm", lambda self, ref: pytest.fail("retrained"))
     again = fmod.FisherLocalizer(tmp_path / "cache", k=3, **cfg).fit(videos[:3])
@@ -151,6 +161,7 @@ def test_triplet_deterministic_and_cached(videos, tmp_path, monkeypatch):
     assert np.allclose(np.linalg.norm(ea, axis=1), 1.0, atol=1e-5) and ea.shape == (len(videos[3]), 8)
     _check_retrieval(a.localize(videos[3]), videos[3], 4)
     _check_retrieval(a.localize_tc(videos[3]), videos[3], 4)
+    _check_accuracy(a.localize(videos[3]), videos[3], videos[:3])
     cached = tmod.TripletLocalizer(_store(tmp_path), k=4, seed=3, **cfg).fit(videos[:3])
     assert cached.trained
     monkeypatch.setattr(tmod, "train_triplet", lambda *a, **k: pytest.fail("retrained"))
@@ -162,6 +173,7 @@ def test_triplet_deterministic_and_cached(videos, tmp_path, monkeypatch):
 # --- PoseNet / SVR ---------------------------------------------------------------
 
 PN = dict(hidden=16, epochs=3, batch=16, betas=(500.0, 62.5))
+PN_TRAINED = dict(PN, hidden=64, epochs=40)  # enough training to beat a constant guess
 
 
 def test_posenet_regression_outputs(videos, tmp_path, monkeypatch):
@@ -172,6 +184,8 @@ def test_posenet_regression_outputs(videos, tmp_path, monkeypatch):
     pred = loc.predict(videos[3])
     m = loc.localize(videos[3])
     _check_regression(m, videos[3])
+    trained = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN_TRAINED).fit(videos[:3])
+    _check_accuracy(trained.localize(videos[3]), videos[3], videos[:3])
     assert np.allclose(np.cos(m.heading_rad[:, 0]), pred[:, 2] / np.hypot(pred[:, 2], pred[:, 3]), atol=1e-6)
     with pytest.raises(ConfigError):
         loc.localize_tc(videos[3])
@@ -183,6 +197,7 @@ def test_posenet_regression_outputs(videos, tmp_path, monkeypatch):
     assert f.shape == (len(videos[3]), 16) and np.allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-5)
     _check_retrieval(nn.localize(videos[3]), videos[3], 2)
     _check_retrieval(nn.localize_tc(videos[3]), videos[3], 2)
+    _check_accuracy(nn.localize(videos[3]), videos[3], videos[:3])
 
 
 def test_svr_on_triplet(videos, tmp_path):
@@ -193,6 +208,7 @@ def test_svr_on_triplet(videos, tmp_path):
     loc.fit(videos[:3])
     assert set(loc.report) >= {"x", "y", "u", "v"}
     _check_regression(loc.localize(videos[3]), videos[3])
+    _check_accuracy(loc.localize(videos[3]), videos[3], videos[:3])
     with pytest.raises(ConfigError):
         loc.localize_tc(videos[3])
     again = SVRLocalizer(TripletLocalizer(_store(tmp_path), seed=0, hidden=16, dim=8, epochs=1, batch=16,
@@ -229,14 +245,24 @@ def test_calibrated_cov_recovers_gaussian():
 
 # --- registry ---------------------------------------------------------------------
 
-def test_registry_names_and_unknown(tmp_path):
-    from carttrack.localizers.registry import LOCALIZER_NAMES, make_localizer
+def test_registry_names_and_unknown(tmp_path, videos):
+    """Every localizer of the registry: a fresh, unfitted one of that name, whose searches
+    refuse to run before fit; the temporal constraint refused by the regressors."""
+    from carttrack.errors import ConfigError
+    from carttrack.localizers.registry import LOCALIZER_NAMES, REGRESSION_NAMES, make_localizer
     assert set(LOCALIZER_NAMES) >= {"cnn", "fisher", "triplet", "posenet", "posenet-nn", "svr-triplet",
                                     "svr-posenet"}
     for name in LOCALIZER_NAMES:
         loc = make_localizer(name, tmp_path, k=3, seed=1)
         assert loc.name == name
-        assert hasattr(loc, "fit") and hasattr(loc, "localize") and hasattr(loc, "localize_tc")
+        with pytest.raises(RuntimeError, match="call fit"):
+            loc.localize(videos[0])
+        if name in REGRESSION_NAMES:
+            with pytest.raises(ConfigError, match="is a regressor"):
+                loc.localize_tc(videos[0])
+        else:
+            with pytest.raises(RuntimeError, match="call fit"):
+                loc.localize_tc(videos[0])
     with pytest.raises(ValueError, match="unknown localizer"):
         make_localizer("resnet-nn", tmp_path)
 

@@ -31,7 +31,10 @@ def test_temporal_constraint_rejects_far_match():
     q[1, 9], q[1, 2] = 1.0, 0.5      # frame 1: best match x=9 (too far), next x=2
     q[2, 9] = 1.0
     m = temporal_constraint(idx, q, ["a", "b", "c"], np.arange(3.0), radius_m=4.0, k=2)
-    assert m.pos_m[:, 0, 0].tolist() == [0.0, 2.0, 3.0] or m.pos_m[1, 0, 0] == 2.0
+    # frame 1 keeps the best match within 4 m of frame 0's (x=2, not x=9); frame 2 matches
+    # nothing within 4 m of x=2 (similarity 0 everywhere there): the first reference in range
+    assert m.pos_m[:, 0, 0].tolist() == [0.0, 2.0, 0.0]
+    np.testing.assert_allclose(m.score[:, 0], [1.0, 0.5, 0.0])
     assert np.all(np.abs(np.diff(m.pos_m[:, 0, 0])) <= 4.0)
     # without the constraint frame 1 jumps to x=9
     i, _ = idx.top_k(q, 1)

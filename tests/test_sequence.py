@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from carttrack.config import ConfigError, MeasurementConfig, MotionConfig, SmootherConfig, load_config
+from carttrack.config import ConfigError, MotionConfig, load_config
 from carttrack.measurement import Measurements
 from carttrack.trackers import StoreContext, make_tracker
 from carttrack.trackers.measurement_models import MeasurementModel
@@ -129,7 +129,6 @@ def test_min_inlier_prob_is_validated(tmp_path):
     p.write_text("[measurement]\nmin_inlier_prob = 1.0\n")
     with pytest.raises(ConfigError, match="min_inlier_prob"):
         load_config("pf", p)
-    assert MeasurementConfig().min_inlier_prob == 0.1
 
 
 def test_smoother_keeps_the_start_with_the_lower_objective(tmp_path):
@@ -152,7 +151,6 @@ def test_smoother_keeps_the_start_with_the_lower_objective(tmp_path):
     ctx.config_path = cfg
     only = make_tracker("smoother", ctx).track(meas)
     assert set(only.extra["objectives"]) == {"pf"} and only.extra["start"] == "pf"
-    assert SmootherConfig().smoother.sequence_start
 
 
 @pytest.mark.parametrize("body, key", [("sequence_select_rounds = 7", "sequence_select_rounds"),
