@@ -32,23 +32,62 @@ from .cache import stable_hash
 from .errors import ConfigError
 
 
+# The rule of a key is declared with its field (checked by _build for every key a file
+# gives); rules across keys are in _validate / _validate_verify.
+
+def between(default, lo: float, hi: float, lo_open: bool = False, hi_open: bool = False):
+    """A key whose value must lie between ``lo`` and ``hi`` (open ends as asked)."""
+    return field(default=default, metadata={"rule": (float(lo), float(hi), lo_open, hi_open)})
+
+
+def positive(default):
+    return field(default=default, metadata={"rule": (0.0, math.inf, True, False)})
+
+
+def non_negative(default):
+    return field(default=default, metadata={"rule": (0.0, math.inf, False, False)})
+
+
+def at_least(minimum: int, default):
+    return field(default=default, metadata={"rule": (float(minimum), math.inf, False, False)})
+
+
+def rule_text(rule) -> str:
+    """The rule of a key in words, for its error message."""
+    lo, hi, lo_open, hi_open = rule
+    if math.isinf(hi):
+        if lo == 0.0:
+            return "must be positive" if lo_open else "must be non-negative"
+        return f"must be {'more than' if lo_open else 'at least'} {lo:g}"
+    return f"must lie in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
+
+
+def _check_rule(path, key: str, f: dataclasses.Field, value) -> None:
+    rule = f.metadata.get("rule")
+    if rule is None:
+        return
+    lo, hi, lo_open, hi_open = rule
+    if (value <= lo if lo_open else value < lo) or (value >= hi if hi_open else value > hi):
+        raise ConfigError(f"{path}: key {key!r} {rule_text(rule)}")
+
+
 @dataclass(frozen=True)
 class MotionConfig:
     """A pushed cart: (x, y, heading) plus a signed speed along the heading."""
 
-    speed_max_mps: float = 1.5           # forward speed limit of the speed state
-    reverse_max_mps: float = 0.3         # backward speed limit (carts are pulled back sometimes)
-    speed_sigma_mps_per_sqrt_s: float = 0.25   # speed random walk: std of the change over 1 s
-    heading_sigma_rad_per_sqrt_s: float = 0.3  # heading random walk: std of the change over 1 s
-    spin_rate_per_s: float = 0.05        # rate of turns on the spot (heavy-tailed heading noise)
-    spin_sigma_rad: float = 0.8          # std of such a turn
-    jitter_sigma_m: float = 0.08         # per-frame position noise (label jitter)
-    lateral_sigma_mps: float = 0.15      # drift across the heading, std per second
-    coherence_s: float = 2.0             # the speed is extrapolated over at most this long a dt
-    gap_sigma_mps: float = 0.4           # isotropic position std per second of a gap beyond coherence_s
-    gap_heading_sigma_rad_per_s: float = 0.1   # heading std per second of a gap beyond coherence_s
-    max_gap_s: float = 600.0             # a gap counts as at most this long: beyond it the cart may be anywhere (the noise stops growing)
-    smoother_speed_sigma_mps: float = 0.45     # smoother (no speed state): std of the forward step per second
+    speed_max_mps: float = positive(1.5)  # forward speed limit of the speed state
+    reverse_max_mps: float = non_negative(0.3)  # backward speed limit (carts are pulled back sometimes)
+    speed_sigma_mps_per_sqrt_s: float = positive(0.25)  # speed random walk: std of the change over 1 s
+    heading_sigma_rad_per_sqrt_s: float = positive(0.3)  # heading random walk: std of the change over 1 s
+    spin_rate_per_s: float = non_negative(0.05)  # rate of turns on the spot (heavy-tailed heading noise)
+    spin_sigma_rad: float = non_negative(0.8)  # std of such a turn
+    jitter_sigma_m: float = positive(0.08)  # per-frame position noise (label jitter)
+    lateral_sigma_mps: float = positive(0.15)  # drift across the heading, std per second
+    coherence_s: float = positive(2.0)  # the speed is extrapolated over at most this long a dt
+    gap_sigma_mps: float = positive(0.4)  # isotropic position std per second of a gap beyond coherence_s
+    gap_heading_sigma_rad_per_s: float = non_negative(0.1)  # heading std per second of a gap beyond coherence_s
+    max_gap_s: float = positive(600.0)  # a gap counts as at most this long: beyond it the cart may be anywhere (the noise stops growing)
+    smoother_speed_sigma_mps: float = positive(0.45)  # smoother (no speed state): std of the forward step per second
 
 
 @dataclass(frozen=True)
@@ -56,11 +95,11 @@ class MeasurementConfig:
     """Mixture likelihood over the top-K candidates plus an outlier floor."""
 
     calibrate: bool = True               # fit the scales below from StoreContext.calibration when present
-    top_k: int = 10                      # candidates used per frame (at most the localizer's K)
-    sigma_pos_m: float = 0.6             # inlier position std (used when not calibrated)
-    sigma_heading_deg: float = 12.0      # inlier heading std (used when not calibrated)
-    temperature: float = 0.02            # softmax temperature over scores (used when not calibrated)
-    rank_decay: float = 0.1              # log-weight lost per rank (used when not calibrated)
+    top_k: int = at_least(1, 10)  # candidates used per frame (at most the localizer's K)
+    sigma_pos_m: float = positive(0.6)  # inlier position std (used when not calibrated)
+    sigma_heading_deg: float = positive(12.0)  # inlier heading std (used when not calibrated)
+    temperature: float = positive(0.02)  # softmax temperature over scores (used when not calibrated)
+    rank_decay: float = non_negative(0.1)  # log-weight lost per rank (used when not calibrated)
     inlier_logit: float = 1.5            # logit of P(some candidate is an inlier) (used when not calibrated)
     inlier_logit_slope: float = 0.0      # d logit / d top score, centred at 0.9 (used when not calibrated)
     inlier_margin_slope: float = 0.0     # d logit / d (top - last candidate's score), centred at 0.05 (used when not calibrated)
@@ -69,17 +108,17 @@ class MeasurementConfig:
     inlier_evidence_slope: float = 0.0   # d logit / d log(1 + most essential-matrix inliers), verified input (used when not calibrated)
     inlier_gain: float = 0.0             # candidate weight logit per log(1 + its inliers), verified input (used when not calibrated)
     refined_logit: float = 0.0           # candidate weight logit of a pose refined from bearings (used when not calibrated)
-    score_window: int = 7                # frames of the trailing means (causal)
-    heading_outlier_prob: float = 0.1    # P(a right-place candidate faces another way) (used when not calibrated)
-    cov_scale: float = 1.0               # multiplies a localizer's own covariance (used when not calibrated)
-    min_sigma_pos_m: float = 0.15        # lower bound of the fitted position std; also added (in quadrature) to a localizer's own covariance
-    min_sigma_heading_deg: float = 2.0   # the same for the heading std
-    min_inlier_prob: float = 0.1         # lower bound of P(some candidate is an inlier) when tracking (the fitted
+    score_window: int = at_least(1, 7)  # frames of the trailing means (causal)
+    heading_outlier_prob: float = between(0.1, 0, 1, hi_open=True)  # P(a right-place candidate faces another way) (used when not calibrated)
+    cov_scale: float = positive(1.0)  # multiplies a localizer's own covariance (used when not calibrated)
+    min_sigma_pos_m: float = positive(0.15)  # lower bound of the fitted position std; also added (in quadrature) to a localizer's own covariance
+    min_sigma_heading_deg: float = positive(2.0)  # the same for the heading std
+    min_inlier_prob: float = between(0.1, 0, 1, hi_open=True)  # lower bound of P(some candidate is an inlier) when tracking (the fitted
                                          # logistic extrapolates badly to conditions the calibration videos lack)
-    likelihood_power: float = 0.7        # tempering of every frame's likelihood (errors are correlated in time)
-    novelty_min: float = 1.0             # a frame retrieving only references of the last novelty_window frames
+    likelihood_power: float = positive(0.7)  # tempering of every frame's likelihood (errors are correlated in time)
+    novelty_min: float = between(1.0, 0, 1, lo_open=True)  # a frame retrieving only references of the last novelty_window frames
                                          # counts this much (1 = off); a new view counts fully
-    novelty_window: int = 3              # frames looked back for repeated references
+    novelty_window: int = at_least(1, 3)  # frames looked back for repeated references
 
 
 @dataclass(frozen=True)
@@ -87,61 +126,61 @@ class MapConfig:
     """Walkable area learned from the reference poses."""
 
     enabled: bool = True                 # use the map prior at all
-    cell_m: float = 0.25                 # grid cell size
-    dilate_m: float = 0.5                # visited cells are dilated by this radius
-    smooth_m: float = 0.25               # Gaussian smoothing std of the dilated occupancy
-    floor: float = 0.02                  # probability ratio off-map / on-map (off the map: unlikely, not forbidden)
-    margin_m: float = 3.0                # grid extends this far beyond the reference poses
+    cell_m: float = positive(0.25)  # grid cell size
+    dilate_m: float = non_negative(0.5)  # visited cells are dilated by this radius
+    smooth_m: float = non_negative(0.25)  # Gaussian smoothing std of the dilated occupancy
+    floor: float = between(0.02, 0, 1, lo_open=True)  # probability ratio off-map / on-map (off the map: unlikely, not forbidden)
+    margin_m: float = non_negative(3.0)  # grid extends this far beyond the reference poses
 
 
 @dataclass(frozen=True)
 class PFSection:
-    particles: int = 1000                # number of particles
-    resample_ess_frac: float = 0.5       # resample (filterpy systematic) when ESS < this * particles
-    init_sigma_m: float = 0.5            # spread of the initial particles around the first frame's candidates
-    init_sigma_heading_deg: float = 10.0 # heading spread of the initial particles around those candidates
-    init_map_frac: float = 0.1           # share of the initial particles drawn uniformly over the map
+    particles: int = at_least(10, 1000)  # number of particles
+    resample_ess_frac: float = between(0.5, 0, 1, lo_open=True)  # resample (filterpy systematic) when ESS < this * particles
+    init_sigma_m: float = positive(0.5)  # spread of the initial particles around the first frame's candidates
+    init_sigma_heading_deg: float = positive(10.0)  # heading spread of the initial particles around those candidates
+    init_map_frac: float = between(0.1, 0, 1)  # share of the initial particles drawn uniformly over the map
     reseed_log_ratio: float = -5.0       # lost: log p(z | particles) - log max_k p(z | candidate k) below this
     reseed_patience_s: float = 2.0       # ... for at least this long (or right after a gap)
-    reseed_min_inlier_prob: float = 0.5  # ... counting only frames whose P(some candidate is right) is at least this
-    reseed_fraction: float = 0.2         # share of particles re-drawn from the candidates when lost
-    reseed_sigma_m: float = 0.4          # position spread of re-seeded particles
-    reseed_sigma_heading_deg: float = 10.0     # heading spread of re-seeded particles
+    reseed_min_inlier_prob: float = between(0.5, 0, 1)  # ... counting only frames whose P(some candidate is right) is at least this
+    reseed_fraction: float = between(0.2, 0, 1)  # share of particles re-drawn from the candidates when lost
+    reseed_sigma_m: float = positive(0.4)  # position spread of re-seeded particles
+    reseed_sigma_heading_deg: float = positive(10.0)  # heading spread of re-seeded particles
 
 
 @dataclass(frozen=True)
 class SmootherSection:
     association: str = "em"              # em (responsibility-weighted candidates) or max-mixture (one candidate)
-    iterations: int = 6                  # association rounds: re-associate at the estimate, re-optimize
+    iterations: int = at_least(1, 6)  # association rounds: re-associate at the estimate, re-optimize
     tolerance: float = 0.01              # em: stop when no pose moves more than this (m, rad)
     min_responsibility: float = 0.02     # em: frames whose inlier responsibility is below this get no factor
     robust: str = "cauchy"               # kernel on the unary factors: cauchy, huber, tukey or none
-    robust_k: float = 2.0                # kernel width, in standard deviations
-    max_lm_iterations: int = 10          # Levenberg-Marquardt iterations per round (warm-started)
+    robust_k: float = positive(2.0)  # kernel width, in standard deviations
+    max_lm_iterations: int = at_least(1, 10)  # Levenberg-Marquardt iterations per round (warm-started)
     marginals: bool = True               # per-frame covariance from gtsam.Marginals
     min_heading_sigma_deg: float = 1.0   # floor of the between-factor heading std
     sequence_start: bool = True          # also start from the most likely candidate sequence (Viterbi) and keep
                                          # the result with the lower negative log posterior
-    sequence_break_prob: float = 0.05    # Viterbi: probability that consecutive chosen candidates are unrelated
+    sequence_break_prob: float = between(0.05, 0, 1, lo_open=True, hi_open=True)  # Viterbi: probability that consecutive chosen candidates are unrelated
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
 
 
 @dataclass(frozen=True)
 class FixedLagSection:
-    lag_s: float = 5.0                   # smoother window; a frame's estimate is output lag_s after it arrives
+    lag_s: float = positive(5.0)  # smoother window; a frame's estimate is output lag_s after it arrives
     method: str = "incremental"          # incremental (iSAM2 IncrementalFixedLagSmoother) or batch (BatchFixedLagSmoother)
 
 
 @dataclass(frozen=True)
 class UKFSection:
-    alpha: float = 1.0                   # MerweScaledSigmaPoints alpha (1 with kappa 0: all weights positive)
+    alpha: float = positive(1.0)  # MerweScaledSigmaPoints alpha (1 with kappa 0: all weights positive)
     beta: float = 2.0                    # MerweScaledSigmaPoints beta
     kappa: float = 0.0                   # MerweScaledSigmaPoints kappa
-    gate_chi2: float = 16.27             # Mahalanobis gate (chi-square, 3 dof; 16.27 = 99.9%)
-    reset_after_s: float = 2.0           # no gated measurement for this long: re-initialise at the top-1 candidate
-    init_sigma_m: float = 1.0            # initial position std
-    init_sigma_heading_deg: float = 20.0 # initial heading std
-    init_sigma_speed_mps: float = 0.5    # initial speed std
+    gate_chi2: float = positive(16.27)  # Mahalanobis gate (chi-square, 3 dof; 16.27 = 99.9%)
+    reset_after_s: float = positive(2.0)  # no gated measurement for this long: re-initialise at the top-1 candidate
+    init_sigma_m: float = positive(1.0)  # initial position std
+    init_sigma_heading_deg: float = positive(20.0)  # initial heading std
+    init_sigma_speed_mps: float = positive(0.5)  # initial speed std
 
 
 @dataclass(frozen=True)
@@ -173,8 +212,8 @@ class UKFConfig:
 class LocalFeatureSection:
     """Local features per image (carttrack/geometry/local_features.py); every key keys the cache."""
 
-    max_keypoints: int = 300             # strongest SIFT keypoints kept per image
-    contrast_threshold: float = 0.02     # SIFT contrastThreshold (OpenCV's default 0.04 finds too few on plain shelves)
+    max_keypoints: int = at_least(8, 300)  # strongest SIFT keypoints kept per image
+    contrast_threshold: float = positive(0.02)  # SIFT contrastThreshold (OpenCV's default 0.04 finds too few on plain shelves)
 
 
 @dataclass(frozen=True)
@@ -182,10 +221,10 @@ class CameraSection:
     """Pinhole camera at 256x144 (carttrack/geometry/camera.py), scaled for other sizes."""
 
     calibrate: bool = True               # fit focal_px, yaw_sign and lateral_sign on consecutive reference frames
-    focal_px: float = 140.0              # focal length in pixels at 256x144 (used when not calibrated)
+    focal_px: float = between(140.0, 0, 100000, lo_open=True, hi_open=True)  # focal length in pixels at 256x144 (used when not calibrated)
     yaw_sign: int = -1                   # heading change = yaw_sign * camera yaw (used when not calibrated)
     lateral_sign: int = -1               # floor bearing = heading + lateral_sign * camera bearing (used when not calibrated)
-    calibration_pairs: int = 300         # frame pairs (1 to 4 frames apart) sampled for the calibration
+    calibration_pairs: int = at_least(10, 300)  # frame pairs (1 to 4 frames apart) sampled for the calibration
     focal_min_px: float = 90.0           # focal lengths searched by the calibration
     focal_max_px: float = 240.0          # (upper end)
 
@@ -194,23 +233,23 @@ class CameraSection:
 class VerifySection:
     """Geometric verification of retrieval candidates (carttrack/geometry/verification.py)."""
 
-    top_k: int = 10                      # candidates verified per frame (the first top_k of the localizer's)
+    top_k: int = at_least(1, 10)  # candidates verified per frame (the first top_k of the localizer's)
     matcher: str = "matmul"              # matmul (one BLAS product per frame for all candidates) or bf (cv2.BFMatcher per pair)
-    ratio: float = 0.8                   # Lowe ratio test on RootSIFT distances
-    min_matches: int = 12                # fewer ratio-test matches: the pair is not verified (no RANSAC)
+    ratio: float = between(0.8, 0, 1, lo_open=True, hi_open=True)  # Lowe ratio test on RootSIFT distances
+    min_matches: int = at_least(5, 12)  # fewer ratio-test matches: the pair is not verified (no RANSAC)
     ransac: str = "usac_fast"            # cv2.findEssentialMat method: usac_fast, usac_default, usac_magsac or ransac
-    ransac_threshold_px: float = 1.0     # RANSAC inlier threshold (pixels at 256x144)
-    ransac_confidence: float = 0.999     # RANSAC confidence
-    ransac_max_iters: int = 500          # RANSAC iteration cap
-    min_inliers: int = 20                # a candidate with at least this many essential-matrix inliers is verified
-    min_inlier_ratio: float = 0.3        # ... and at least this share of its matches
-    max_yaw_deg: float = 60.0            # a relative yaw beyond this is not believed (the pair is not verified)
-    static_flow_px: float = 0.7          # median match displacement below this: the same view (yaw 0, no bearing)
-    min_parallax_px: float = 1.5         # median rotation-compensated displacement below this: no bearing
-    stop_after_verified: int = 0         # stop verifying a frame's candidates after this many verified (0: verify all)
-    cluster_radius_m: float = 3.0        # verified candidates within this of the best one refine its pose
-    prior_weight: float = 30.0           # weight (in inliers) of the prior at the best verified candidate's position
-    max_shift_m: float = 2.0             # a refined position further than this from that candidate is not used
+    ransac_threshold_px: float = positive(1.0)  # RANSAC inlier threshold (pixels at 256x144)
+    ransac_confidence: float = between(0.999, 0, 1, lo_open=True, hi_open=True)  # RANSAC confidence
+    ransac_max_iters: int = at_least(1, 500)  # RANSAC iteration cap
+    min_inliers: int = non_negative(20)  # a candidate with at least this many essential-matrix inliers is verified
+    min_inlier_ratio: float = between(0.3, 0, 1)  # ... and at least this share of its matches
+    max_yaw_deg: float = positive(60.0)  # a relative yaw beyond this is not believed (the pair is not verified)
+    static_flow_px: float = non_negative(0.7)  # median match displacement below this: the same view (yaw 0, no bearing)
+    min_parallax_px: float = non_negative(1.5)  # median rotation-compensated displacement below this: no bearing
+    stop_after_verified: int = non_negative(0)  # stop verifying a frame's candidates after this many verified (0: verify all)
+    cluster_radius_m: float = positive(3.0)  # verified candidates within this of the best one refine its pose
+    prior_weight: float = positive(30.0)  # weight (in inliers) of the prior at the best verified candidate's position
+    max_shift_m: float = positive(2.0)  # a refined position further than this from that candidate is not used
 
 
 @dataclass(frozen=True)
@@ -228,7 +267,8 @@ CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("smoother", "association"): ("em", "max-mixture"),
            ("fixedlag", "method"): ("incremental", "batch"),
            ("verify", "matcher"): ("matmul", "bf"),
-           ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac")}
+           ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac"),
+           ("camera", "yaw_sign"): (-1, 1), ("camera", "lateral_sign"): (-1, 1)}
 
 
 NUMERIC_LIMIT = 1e6  # every int and float key lies in [-NUMERIC_LIMIT, NUMERIC_LIMIT] unless its field says otherwise
@@ -238,7 +278,7 @@ def numeric_range(f: dataclasses.Field) -> tuple[float, float]:
     """The finite range of a numeric config key: ``field(metadata={"range": (lo, hi)})``
     when the field declares one, else the rule for every int and float key,
     ``[-NUMERIC_LIMIT, NUMERIC_LIMIT]`` (so keys added later are bounded too; the
-    key-specific rules in :func:`_validate` come on top)."""
+    key's own rule, :func:`between` / :func:`positive` / ..., comes on top)."""
     lo, hi = f.metadata.get("range", (-NUMERIC_LIMIT, NUMERIC_LIMIT))
     return float(lo), float(hi)
 
@@ -288,124 +328,30 @@ def _build(cls, data: dict, path, prefix: str = ""):
             value = _check_value(path, full, tp, value)
             if tp in (int, float):
                 _check_range(path, full, known[key], value)
+                _check_rule(path, full, known[key], value)
             section = prefix[:-1].split(".")[-1] if prefix else ""
             choices = CHOICES.get((section, key))
             if choices and value not in choices:
-                raise ConfigError(f"{path}: key {full!r} must be one of {', '.join(choices)}, got {value!r}")
+                raise ConfigError(f"{path}: key {full!r} must be one of {', '.join(map(str, choices))}, got {value!r}")
             kwargs[key] = value
     return cls(**kwargs)
 
 
 def _validate(cfg, path) -> None:
-    """Range checks that types alone do not catch."""
-    def bad(key, rule):
-        raise ConfigError(f"{path}: key {key!r} {rule}")
-    m = getattr(cfg, "measurement", None)
-    if m is not None:
-        if m.top_k < 1:
-            bad("measurement.top_k", "must be at least 1")
-        for k in ("sigma_pos_m", "sigma_heading_deg", "temperature", "cov_scale", "min_sigma_pos_m",
-                  "min_sigma_heading_deg", "likelihood_power"):
-            if getattr(m, k) <= 0:
-                bad(f"measurement.{k}", "must be positive")
-        if m.rank_decay < 0:
-            bad("measurement.rank_decay", "must be non-negative")
-        if not 0 < m.novelty_min <= 1:
-            bad("measurement.novelty_min", "must lie in (0, 1]")
-        if m.score_window < 1:
-            bad("measurement.score_window", "must be at least 1")
-        if m.novelty_window < 1:
-            bad("measurement.novelty_window", "must be at least 1")
-        if not 0 <= m.heading_outlier_prob < 1:
-            bad("measurement.heading_outlier_prob", "must lie in [0, 1)")
-        if not 0.0 <= m.min_inlier_prob < 1.0:
-            bad("measurement.min_inlier_prob", "must lie in [0, 1)")
-    mo = cfg.motion
-    for k in ("speed_max_mps", "speed_sigma_mps_per_sqrt_s", "heading_sigma_rad_per_sqrt_s", "jitter_sigma_m",
-              "lateral_sigma_mps", "coherence_s", "gap_sigma_mps", "smoother_speed_sigma_mps", "max_gap_s"):
-        if getattr(mo, k) <= 0:
-            bad(f"motion.{k}", "must be positive")
-    for k in ("reverse_max_mps", "spin_rate_per_s", "spin_sigma_rad", "gap_heading_sigma_rad_per_s"):
-        if getattr(mo, k) < 0:
-            bad(f"motion.{k}", "must be non-negative")
-    mp = getattr(cfg, "map", None)
-    if mp is not None:
-        if mp.cell_m <= 0:
-            bad("map.cell_m", "must be positive")
-        if not 0 < mp.floor <= 1:
-            bad("map.floor", "must lie in (0, 1]")
-        if mp.dilate_m < 0 or mp.smooth_m < 0 or mp.margin_m < 0:
-            bad("map.dilate_m/smooth_m/margin_m", "must be non-negative")
-    pf = getattr(cfg, "pf", None)
-    if pf is not None:
-        if pf.particles < 10:
-            bad("pf.particles", "must be at least 10")
-        if not 0 < pf.resample_ess_frac <= 1:
-            bad("pf.resample_ess_frac", "must lie in (0, 1]")
-        for k in ("init_map_frac", "reseed_fraction", "reseed_min_inlier_prob"):
-            if not 0 <= getattr(pf, k) <= 1:
-                bad(f"pf.{k}", "must lie in [0, 1]")
-        for k in ("init_sigma_m", "init_sigma_heading_deg", "reseed_sigma_m", "reseed_sigma_heading_deg"):
-            if getattr(pf, k) <= 0:
-                bad(f"pf.{k}", "must be positive")
+    """The rules across keys of a tracker config (each key's own rule is on its field)."""
     sm = getattr(cfg, "smoother", None)
-    if sm is not None:
-        if sm.iterations < 1 or sm.max_lm_iterations < 1:
-            bad("smoother.iterations/max_lm_iterations", "must be at least 1")
-        if sm.robust_k <= 0:
-            bad("smoother.robust_k", "must be positive")
-        if not 1 <= sm.sequence_select_rounds <= sm.iterations:
-            bad("smoother.sequence_select_rounds", "must lie in [1, smoother.iterations]")
-        if not 0.0 < sm.sequence_break_prob < 1.0:
-            bad("smoother.sequence_break_prob", "must lie in (0, 1)")
-    fl = getattr(cfg, "fixedlag", None)
-    if fl is not None and fl.lag_s <= 0:
-        bad("fixedlag.lag_s", "must be positive")
-    u = getattr(cfg, "ukf", None)
-    if u is not None:
-        for k in ("alpha", "gate_chi2", "reset_after_s", "init_sigma_m", "init_sigma_heading_deg",
-                  "init_sigma_speed_mps"):
-            if getattr(u, k) <= 0:
-                bad(f"ukf.{k}", "must be positive")
+    if sm is not None and not 1 <= sm.sequence_select_rounds <= sm.iterations:
+        raise ConfigError(f"{path}: key 'smoother.sequence_select_rounds' must lie in [1, smoother.iterations]")
 
 
 def _validate_verify(cfg, path) -> None:
-    """Range checks of the verification config."""
-    def bad(key, rule):
-        raise ConfigError(f"{path}: key {key!r} {rule}")
-    v, c, lf = cfg.verify, cfg.camera, cfg.local_features
-    for k in ("top_k", "min_matches", "ransac_max_iters"):
-        if getattr(v, k) < 1:
-            bad(f"verify.{k}", "must be at least 1")
-    if v.min_matches < 5:
-        bad("verify.min_matches", "must be at least 5 (the essential matrix needs 5 points)")
-    for k in ("ransac_threshold_px", "cluster_radius_m", "max_shift_m", "prior_weight", "max_yaw_deg"):
-        if not getattr(v, k) > 0:
-            bad(f"verify.{k}", "must be positive")
-    for k in ("ratio", "ransac_confidence"):
-        if not 0 < getattr(v, k) < 1:
-            bad(f"verify.{k}", "must lie in (0, 1)")
-    if not 0 <= v.min_inlier_ratio <= 1:
-        bad("verify.min_inlier_ratio", "must lie in [0, 1]")
-    for k in ("min_inliers", "stop_after_verified"):
-        if getattr(v, k) < 0:
-            bad(f"verify.{k}", "must be non-negative")
-    for k in ("static_flow_px", "min_parallax_px"):
-        if getattr(v, k) < 0:
-            bad(f"verify.{k}", "must be non-negative")
-    if not 0 < c.focal_px < 1e5:
-        bad("camera.focal_px", "must be positive")
-    for k in ("yaw_sign", "lateral_sign"):
-        if getattr(c, k) not in (-1, 1):
-            bad(f"camera.{k}", "must be -1 or 1")
-    if c.calibration_pairs < 10:
-        bad("camera.calibration_pairs", "must be at least 10")
-    if not 0 < c.focal_min_px < c.focal_max_px:
-        bad("camera.focal_min_px/focal_max_px", "must satisfy 0 < focal_min_px < focal_max_px")
-    if lf.max_keypoints < 8:
-        bad("local_features.max_keypoints", "must be at least 8")
-    if not lf.contrast_threshold > 0:
-        bad("local_features.contrast_threshold", "must be positive")
+    """The rules across keys of the verification config."""
+    c = cfg.camera
+    if not c.focal_min_px < c.focal_max_px:
+        raise ConfigError(f"{path}: key 'camera.focal_min_px/focal_max_px' must satisfy 0 < focal_min_px < "
+                          "focal_max_px")
+    if not c.focal_min_px > 0:
+        raise ConfigError(f"{path}: key 'camera.focal_min_px' must be positive")
 
 
 def config_class(tracker: str):

@@ -187,3 +187,31 @@ def test_config_path_reaches_the_tracker(tmp_path):
     bad.write_text("[pf]\nnope = 1\n")
     with pytest.raises(ConfigError):
         make_tracker("pf", StoreContext(np.zeros((0, 2)), np.zeros(0), [], bad, 0))
+
+
+@pytest.mark.parametrize("name", ["pf", "smoother", "ukf", "verify"])
+def test_every_declared_rule_is_enforced_at_its_edge(tmp_path, name):
+    """Each key with a rule on its field (between / positive / non_negative / at_least):
+    its default obeys it, the value just outside is refused naming the key."""
+    import math
+    from carttrack.config import _check_rule, rule_text
+    cls = CONFIG_CLASSES[name]
+    hints = typing.get_type_hints(cls)
+    checked = 0
+    for sec in dataclasses.fields(cls):
+        for f in dataclasses.fields(hints[sec.name]):
+            rule = f.metadata.get("rule")
+            if rule is None:
+                continue
+            lo, hi, lo_open, hi_open = rule
+            _check_rule("<defaults>", f.name, f, getattr(getattr(cls(), sec.name), f.name))  # the default obeys it
+            tp = typing.get_type_hints(hints[sec.name])[f.name]
+            bad = lo if lo_open else (lo - 1 if tp is int else lo - 1e-3)
+            if lo == -math.inf or (tp is int and lo_open):
+                bad = hi if hi_open else hi + 1
+            p = tmp_path / f"{sec.name}-{f.name}.toml"
+            p.write_text(f"[{sec.name}]\n{f.name} = {tp(bad)!r}\n".replace("'", ""))
+            with pytest.raises(ConfigError, match=rf"{sec.name}\.{f.name}'? {re.escape(rule_text(rule))}"):
+                load_config(name, p)
+            checked += 1
+    assert checked >= 5
