@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from carttrack import synthetic as S
+from carttrack.synthetic import dataset as synthetic_dataset
 from carttrack.synthetic.render import _Store, _store
 from carttrack.synthetic.tours import _poses_cached
 
@@ -319,7 +320,7 @@ def test_ensure_reuses_existing(store, cache_dir, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("must not regenerate")
 
-    monkeypatch.setattr(S, "_write", boom)
+    monkeypatch.setattr(synthetic_dataset, "_write", boom)
     again = S.ensure_synthetic_store(cache_dir, SMALL, progress=False)
     assert again == store
     assert (store / "training_list.csv").stat().st_mtime_ns == mtime
@@ -338,7 +339,7 @@ def _fake_write(calls):
 
 def test_ensure_regenerates_incomplete(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(S, "_write", _fake_write(calls))
+    monkeypatch.setattr(synthetic_dataset, "_write", _fake_write(calls))
     cfg = S.SyntheticConfig(size="small", seed=7)
     path = S.synthetic_store_path(tmp_path, cfg)
     path.mkdir(parents=True)
@@ -352,7 +353,7 @@ def test_ensure_regenerates_incomplete(tmp_path, monkeypatch):
 
 
 def test_generate_replaces_existing(tmp_path, monkeypatch):
-    monkeypatch.setattr(S, "_write", _fake_write([]))
+    monkeypatch.setattr(synthetic_dataset, "_write", _fake_write([]))
     out = tmp_path / "store"
     out.mkdir()
     (out / "old.txt").write_text("old")
