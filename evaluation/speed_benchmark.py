@@ -586,7 +586,7 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
         build_index(subset, [feats[o.video_id] for o in subset], DEFAULT_INDEX, cache_dir=dest)
     if geometry:
         from carttrack.geometry.local_features import LocalFeatureStore, SiftExtractor
-        from carttrack.pipeline import calibration_pairs, make_geometry
+        from carttrack.protocol import calibration_pairs, make_geometry
         geo = make_geometry(dest)
         src_lf = LocalFeatureStore(SiftExtractor(geo.cfg.local_features), cache)
         dst_lf = geo.store
