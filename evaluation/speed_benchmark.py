@@ -9,14 +9,22 @@ Sections (``--sections``, any subset, in this order):
   leave-one-video-out over the labelled videos (cnn, no tracker): per-frame position
   error pooled and per video, bytes, fit and search time.
 * ``index-tracker``: exact vs the default index with the tracker on top (same protocol).
+* ``rescore``: 1-NN and the 4 m temporal constraint (leave-one-video-out) with the exact
+  index, the default compact index, and the compact index re-scored exactly from the
+  memory-mapped feature cache; error, time and memory.
 * ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
 * ``stages``: each stage's time per frame on the same frames of the query video, in one
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
   default compact index), calibration pairs, tracker, writing. More stages: add a
   function to :data:`STAGES` with :func:`stage`.
+* ``geometry``: SIFT per image, verification of K candidates per frame and visual odometry per
+  frame pair, each with one BLAS thread (default) and threaded BLAS, interleaved rounds.
 * ``run``: end to end ``carttrack run VIDEO`` (default 4: the video whose features are
-  *not* cached, against cached reference features) under ``/usr/bin/time -v``: frames/s
-  and peak memory.
+  *not* cached, against cached reference features), ``--no-verify``, under ``/usr/bin/time -v``:
+  frames/s and peak memory.
+* ``run-all``: the same with everything ``run`` does by default (the query's SIFT and the
+  verification of its candidates), the references' local features, camera and verified
+  calibration pairs prepared in the cache first.
 * ``first``: ``carttrack run VIDEO --cache EMPTY`` from an empty cache (model export,
   every reference and query feature, calibration, tracker): minutes and peak memory.
 
@@ -30,6 +38,7 @@ usage: python evaluation/speed_benchmark.py [--data ../shared/egocart] [--sectio
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import re
@@ -53,13 +62,15 @@ from carttrack.protocol import lovo_folds, reference_for
 
 HERE = Path(__file__).resolve().parent
 
-SECTIONS = ("index", "index-tracker", "layout", "stages", "run", "first")
+SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "run-all", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
+          "rescore": "Compact index with exact re-scoring: 1-NN and the 4 m temporal constraint",
           "layout": "CNN thread and batch layout",
-          "stages": "Time per stage", "run": "End to end: a new video against cached references",
+          "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
+          "run-all": "End to end, everything on: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
 
@@ -254,12 +265,33 @@ def _extract(ctx):
     return secs, n, "the next batch decoded in a thread while the network runs"
 
 
-@stage("cached features of the references: hash the images + load the npz (run does it 5 times)")
+@stage("cached features of the references, first time in a process: hash every image, load + checksum the npz, "
+       "memory-map it")
 def _cache_load(ctx):
+    import carttrack.cache as cache_mod
+    import carttrack.features as features_mod
+    cache_mod._FILE_DIGESTS.clear()
+    features_mod._VERIFIED_ENTRIES.clear()
     store = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
-    secs, _ = _timed(lambda: [store.video_features(r) for r in ctx["refs"]])
+    secs, _ = _timed(lambda: [store.mapped_video_features(r) for r in ctx["refs"]])
     return secs, len(ctx["query"]), (f"{sum(len(r) for r in ctx['refs'])} reference frames once; per query "
-                                     "frame; `run` loads every reference video again in each calibration pair")
+                                     "frame")
+
+
+@stage("the same again (what `run`'s other 4 loads of each reference video cost): memoised image digests "
+       "(one stat per image), the checked entry memory-mapped")
+def _cache_load_again(ctx):
+    store = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
+    secs, _ = _timed(lambda: [store.mapped_video_features(r) for r in ctx["refs"]])
+    cold = FeatureStore(EfficientNetLite0(cache_dir=ctx["cache"]), ctx["cache"])
+    import carttrack.cache as cache_mod
+    saved = dict(cache_mod._FILE_DIGESTS)
+    cache_mod._FILE_DIGESTS.clear()
+    before, _ = _timed(lambda: [cold.video_features(r) for r in ctx["refs"]])  # each image hashed, npz loaded
+    cache_mod._FILE_DIGESTS.update(saved)
+    return secs, len(ctx["query"]), (f"before this branch every load hashed every image and loaded the npz "
+                                     f"again: {1e3 * before / len(ctx['query']):.3f} ms per query frame in "
+                                     "this run")
 
 
 def _retrieval(ctx, index_name):
@@ -333,6 +365,185 @@ def stages_section(ds, cache: Path, video_id: int, n_frames: int, k: int, tracke
     return "\n".join(out) + "\n"
 
 
+# ---------------------------------------------------------------------------- rescoring
+
+def _rss_kb() -> dict:
+    """RssAnon / RssFile of this process (kB), from /proc/self/status."""
+    out = {}
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(("RssAnon:", "RssFile:")):
+                out[line.split(":")[0]] = int(line.split()[1])
+    except OSError:
+        pass
+    return out
+
+
+def rescore_section(ds, cache: Path, k: int, rescores=(50,)) -> str:
+    """1-NN and the 4 m temporal constraint, leave-one-video-out, with the exact index,
+    the default compact index as it is, and the compact index whose best candidates are
+    re-scored exactly from the memory-mapped feature cache."""
+    from carttrack.localizers.retrieval import RetrievalLocalizer
+    store = FeatureStore(EfficientNetLite0(cache_dir=cache), cache)
+    variants = [("exact", "exact", 0), (DEFAULT_INDEX, DEFAULT_INDEX, 0)] + \
+        [(f"{DEFAULT_INDEX} + exact re-scoring of the best {r}", DEFAULT_INDEX, r) for r in rescores]
+    errs, secs, mem = {}, {}, {}
+    for label, index, rescore in variants:
+        for video, refs in lovo_folds(ds):
+            loc = RetrievalLocalizer(store, k=k, index=index, rescore=rescore)
+            before = _rss_kb()
+            loc.fit(refs)
+            for method in ("none", "tc"):
+                t0 = time.perf_counter()
+                m = loc.localize_tc(video) if method == "tc" else loc.localize(video)
+                secs[(label, method)] = secs.get((label, method), 0.0) + time.perf_counter() - t0
+                errs[(label, method, video.video_id)] = position_error_m(m.best().pos_m, video.pos_m)
+            after = _rss_kb()
+            rows = getattr(loc.index, "exact_rows", None)
+            mem.setdefault(label, []).append((loc.index.nbytes, len(loc.index),
+                                              0 if rows is None else sum(p.nbytes for p in rows.parts),
+                                              0 if rows is None else rows.nbytes,
+                                              after.get("RssFile", 0) - before.get("RssFile", 0),
+                                              after.get("RssAnon", 0) - before.get("RssAnon", 0)))
+            del loc
+    vids = list(ds.labelled_ids)
+    n_frames = sum(len(ds.video(v)) for v in vids)
+    out = [f"Leave-one-video-out over videos {','.join(map(str, vids))} (cnn, top-{k}; `none`: 1-NN, `tc`: the "
+           "paper's 4 m temporal constraint). Position error of the top candidate, pooled over the "
+           f"{n_frames} frames, and per video (mean / median). Memory per fold: the index (codes + poses + "
+           "quantizer) in process memory; the exact rows memory-mapped from the feature cache (pages read on "
+           "access: page cache, reclaimable, shared with every process reading the cache); the change of this "
+           "process's file-backed and anonymous resident memory over fit + both searches (mean of the folds; "
+           "the first fold also pays the imports).\n",
+           "| index | method | mean (m) | median (m) | > 2 m | per video: " + ", ".join(map(str, vids)) +
+           " | ms/frame | index MB per 13,000 frames | exact rows mapped (MB, fold) | rows in memory (MB) | "
+           "RssFile +MB | RssAnon +MB |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for label, _, _ in variants:
+        ms = mem[label]
+        nb = np.array([x[0] for x in ms], float)
+        nr = np.array([x[1] for x in ms], float)
+        per_frame = np.polyfit(nr, nb, 1) if len(set(nr)) > 1 else (nb[0] / nr[0], 0.0)
+        mb13 = (per_frame[0] * FRAMES_PER_STORE + per_frame[1]) / 1e6
+        for method in ("none", "tc"):
+            pe = np.concatenate([errs[(label, method, v)] for v in vids])
+            pv = ", ".join(f"{errs[(label, method, v)].mean():.3f} / {np.median(errs[(label, method, v)]):.3f}"
+                           for v in vids)
+            out.append(f"| {label} | {method} | {pe.mean():.3f} | {np.median(pe):.3f} | "
+                       f"{100 * np.mean(pe > 2):.2f} % | {pv} | {1e3 * secs[(label, method)] / n_frames:.3f} | "
+                       f"{mb13:.1f} | {np.mean([x[2] for x in ms]) / 1e6:.1f} | "
+                       f"{np.mean([x[3] for x in ms]) / 1e6:.1f} | {np.mean([x[4] for x in ms]) / 1024:.1f} | "
+                       f"{np.mean([x[5] for x in ms]) / 1024:.1f} |")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- geometry
+
+def _median_rounds(fns: dict, rounds: int) -> tuple[dict, dict]:
+    """Wall and CPU (this process, all threads) seconds of each ``fns[label]()`` in
+    ``rounds`` interleaved rounds: two dicts label -> list."""
+    wall = {label: [] for label in fns}
+    cpu = {label: [] for label in fns}
+    for _ in range(rounds):
+        for label, fn in fns.items():
+            c0 = time.process_time()
+            wall[label].append(_timed(fn)[0])
+            cpu[label].append(time.process_time() - c0)
+    return wall, cpu
+
+
+def geometry_section(ds, cache: Path, video_id: int, n_frames: int, k: int, rounds: int = 3) -> str:
+    """Per frame: SIFT extraction, verification of K candidates (fresh: no memo, no
+    disk cache) and visual odometry of consecutive frames, each with numpy's BLAS limited
+    to one thread (the default) and threaded (the previous behaviour), in interleaved
+    rounds on the same frames; local features of the references from the cache."""
+    import contextlib
+
+    import carttrack.geometry.odometry as odo_mod
+    import carttrack.geometry.verification as ver_mod
+    from threadpoolctl import threadpool_info
+
+    from carttrack.geometry.local_features import LocalFeatureSet, SiftExtractor
+    from carttrack.geometry.odometry import VisualOdometry
+    from carttrack.geometry.service import GeometricVerification
+    from carttrack.geometry.verification import Verifier
+    from carttrack.localizers.registry import make_localizer
+    from carttrack.measurement import Measurements
+    video, refs = ds.video(video_id), reference_for(ds, video_id)
+    n = min(n_frames, len(video))
+    geo = GeometricVerification(cache_dir=cache)
+    m = make_localizer("cnn", cache, k=k).fit(refs).localize(video)
+    meas = Measurements(m.names[:n], m.t_s[:n], m.pos_m[:n], m.heading_rad[:n], m.score[:n], m.valid[:n], None,
+                        m.ref_index[:n], m.source)
+    cam = geo.camera(refs)
+    qf = geo.store.video_features(video)
+    q = LocalFeatureSet(qf.names[:n], qf.offsets[:n + 1], qf.keypoints_px, qf.descriptors)
+    rf = geo.store.videos_features(refs)
+    ex = SiftExtractor(geo.cfg.local_features)
+    paths, names = video.image_paths[:n], video.names[:n]
+    ex.extract(paths[:5], names[:5])  # warm up
+    t_sift = _timed(ex.extract, paths, names)[0] / n
+    vo = VisualOdometry(cache_dir=cache)
+    vcam = vo.camera(refs)
+    pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)])
+    timing = {}
+
+    def verify():
+        ver = Verifier(geo.cfg.verify, cam, None, geo.store.extractor.params)
+        ver.verify(meas, q, rf)
+        if ver_mod.one_blas_thread is not contextlib.nullcontext:  # the default's split
+            timing.update({key: ver.timing[key] / n for key in ("pairs", "match_s", "geometry_s")})
+
+    def odometry():
+        vo.raw_steps(q, video.t_s[:n], pairs, vcam)
+
+    def unlimited(fn):
+        def run():
+            with contextlib.ExitStack() as st:
+                for mod in (ver_mod, odo_mod):
+                    st.enter_context(_patched(mod, "one_blas_thread", contextlib.nullcontext))
+                fn()
+        return run
+
+    res, cpu = _median_rounds({"verify-1": verify, "verify-T": unlimited(verify), "odo-1": odometry,
+                               "odo-T": unlimited(odometry)}, rounds)
+    blas = max((i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"), default=0)
+    ms = {label: 1e3 * float(np.median(v)) / n for label, v in res.items()}
+    ms_pair = {label: v * n / (n - 1) for label, v in ms.items() if label.startswith("odo")}
+    cpu_ms = {label: 1e3 * float(np.median(v)) / (n if label.startswith("verify") else n - 1)
+              for label, v in cpu.items()}
+    rows = [f"Query video {video_id}, first {n} frames, against videos {','.join(str(r.video_id) for r in refs)} "
+            f"(their local features cached). Median of {rounds} interleaved rounds; BLAS threaded = "
+            f"{blas} threads (numpy's default here). Verification: fresh verifier (no memo, no disk cache), "
+            f"{timing['pairs']:.1f} pairs per frame. Odometry: `VisualOdometry.raw_steps` of the {n - 1} "
+            "consecutive pairs (matching + essential matrix; local features in memory).\n",
+            "CPU: this process's CPU time (all its threads) per frame, what an idle core would take.\n",
+            "| stage | wall ms, one BLAS thread (default) | wall ms, BLAS threaded (before) | wall ratio | "
+            "CPU ms, one thread | CPU ms, threaded | target (wall) |", "|---|---|---|---|---|---|---|",
+            f"| local features (SIFT, {geo.cfg.local_features.max_keypoints} keypoints; decode + detect + "
+            f"describe), per image | {1e3 * t_sift:.1f} | | | | | extracted once per frame, cached |",
+            f"| verification of K = {min(geo.cfg.verify.top_k, k)} candidates, per frame | {ms['verify-1']:.1f} | "
+            f"{ms['verify-T']:.1f} | {ms['verify-T'] / ms['verify-1']:.1f}x | {cpu_ms['verify-1']:.1f} | "
+            f"{cpu_ms['verify-T']:.1f} | <= 25 ms: {'ok' if ms['verify-1'] <= 25 else 'MISSED'} |",
+            f"| visual odometry, per frame pair | {ms_pair['odo-1']:.1f} | {ms_pair['odo-T']:.1f} | "
+            f"{ms_pair['odo-T'] / ms_pair['odo-1']:.1f}x | {cpu_ms['odo-1']:.1f} | {cpu_ms['odo-T']:.1f} | "
+            f"<= 15 ms: {'ok' if ms_pair['odo-1'] <= 15 else 'MISSED'} |",
+            "", f"Verification split (last round, one thread): matching {1e3 * timing['match_s']:.1f} ms/frame, "
+            f"essential matrix + pose {1e3 * timing['geometry_s']:.1f} ms/frame.",
+            "", "Wall seconds per round: " + "; ".join(f"{label} " + ", ".join(f"{x:.2f}" for x in v)
+                                                       for label, v in res.items())]
+    return "\n".join(rows) + "\n"
+
+
+@contextlib.contextmanager
+def _patched(mod, name, value):
+    old = getattr(mod, name)
+    setattr(mod, name, value)
+    try:
+        yield
+    finally:
+        setattr(mod, name, old)
+
+
 # ---------------------------------------------------------------------------- end to end
 
 def timed_run(args_list: list[str], cache: Path) -> dict:
@@ -345,15 +556,19 @@ def timed_run(args_list: list[str], cache: Path) -> dict:
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-2000:]}")
     m = re.search(r"Maximum resident set size \(kbytes\): (\d+)", p.stderr)
+    cpu = [float(x) for x in re.findall(r"(?:User|System) time \(seconds\): ([\d.]+)", p.stderr)]
     return {"wall_s": wall, "peak_mb": int(m.group(1)) / 1024 if m else float("nan"), "stdout": p.stdout,
+            "cpu_s": sum(cpu) if cpu else float("nan"),
             "cmd": " ".join(["carttrack", "run", *args_list, "--cache", str(cache), "--no-progress"])}
 
 
-def reference_cache(ds, cache: Path, video_id: int, dest: Path) -> None:
+def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False) -> None:
     """A cache holding only what derives from the reference videos: their features and
     the exported model (copied from ``cache``), and the default index's PCA of the
     reference set and of each leave-one-out subset (the calibration pairs' indexes),
-    fitted here on the references alone. The query video is new to it."""
+    fitted here on the references alone. With ``geometry`` also the references' local
+    features (linked from ``cache``), the camera calibrated on them and the verified
+    calibration pairs (computed here). The query video is new to it."""
     ex = EfficientNetLite0(cache_dir=cache)
     ex.session()  # export once into the source cache if needed
     src = FeatureStore(ex, cache)
@@ -369,16 +584,33 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path) -> None:
     feats = {r.video_id: dst.video_features(r) for r in refs}
     for subset in [refs] + [[o for o in refs if o is not r] for r in refs]:
         build_index(subset, [feats[o.video_id] for o in subset], DEFAULT_INDEX, cache_dir=dest)
+    if geometry:
+        from carttrack.geometry.local_features import LocalFeatureStore, SiftExtractor
+        from carttrack.protocol import calibration_pairs, make_geometry
+        geo = make_geometry(dest)
+        src_lf = LocalFeatureStore(SiftExtractor(geo.cfg.local_features), cache)
+        dst_lf = geo.store
+        dst_lf.folder().mkdir(parents=True, exist_ok=True)
+        for r in refs:
+            src_lf.video_features(r)  # computed into the shared cache if missing
+            name = f"{src_lf.key(r.image_paths, r.names)}.npz"
+            (dst_lf.folder() / name).symlink_to(src_lf.folder() / name)
+        calibration_pairs("cnn", refs, dest, 10, geometry=geo)  # camera + verified pairs, cached in dest
 
 
-def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool) -> str:
+def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
+                geometry: bool = False) -> str:
     n = len(ds.video(video_id))
     n_ref = sum(len(r) for r in reference_for(ds, video_id))
     tmp = Path(tempfile.mkdtemp(prefix="carttrack_empty_" if first else "carttrack_refs_"))
     try:
         if not first:
-            reference_cache(ds, cache, video_id, tmp)
+            t0 = time.perf_counter()
+            reference_cache(ds, cache, video_id, tmp, geometry)
+            prep_s = time.perf_counter() - t0
         args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
+        if not geometry:
+            args.append("--no-verify")
         r = timed_run(args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -386,16 +618,25 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     cmd = re.sub(r"/tmp/carttrack_\w+", "/tmp/TMP", r["cmd"])
     if first:
         what = (f"First run from an empty cache: the ONNX export, the features of all {n_ref + n} frames "
-                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`.")
+                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`, `--no-verify`.")
         target = f"{r['wall_s'] / 60:.2f} min (target <= 2 min: {'ok' if r['wall_s'] <= 120 else 'MISSED'})"
+    elif geometry:
+        what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their CNN and local "
+                "features, the camera calibrated on them, the verified calibration pairs (prepared in "
+                f"{prep_s:.0f} s, not counted), the cached ONNX model); everything `run` does by default: "
+                f"the query's CNN features and SIFT, verification of its candidates, tracker `{tracker}`. "
+                "Visual odometry is not part of `run` on this branch.")
+        fps = n / r["wall_s"]
+        target = f"{fps:.1f} frames/s (target >= 40: {'ok' if fps >= 40 else 'MISSED'})"
     else:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their features, "
                 f"the default index's PCA of the reference set and of its leave-one-out subsets, all fitted on "
-                f"the references alone) and the cached ONNX model; tracker `{tracker}`, no verification.")
+                f"the references alone) and the cached ONNX model; tracker `{tracker}`, `--no-verify`.")
         fps = n / r["wall_s"]
         target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
-    return (f"{what}\n\n| command | wall s | result | peak memory (max RSS) |\n|---|---|---|---|\n"
-            f"| `{cmd}` | {r['wall_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
+    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
+            f"|---|---|---|---|---|\n"
+            f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
             f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |\n\n"
             f"Wall time includes the Python start and the imports. {errs[0] if errs else ''}\n")
 
@@ -429,6 +670,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tracker", default="smoother")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--frames", type=int, default=512, help="frames for the decode and CNN stages")
+    ap.add_argument("--rescores", default="50", help="re-scored candidates of the rescore section")
+    ap.add_argument("--geometry-frames", type=int, default=150, help="frames for the geometry section")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of the geometry section")
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
     ap.add_argument("--tracker-variants", default=f"exact,{DEFAULT_INDEX},pca512-f16",
                     help="index variants of index-tracker")
@@ -447,10 +691,15 @@ def main(argv=None) -> int:
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 128)
+        elif s == "rescore":
+            body = rescore_section(ds, cache, args.k, tuple(int(x) for x in args.rescores.split(",")))
+        elif s == "geometry":
+            body = geometry_section(ds, cache, args.video, args.geometry_frames, args.k, args.rounds)
         elif s == "stages":
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:
-            body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"))
+            body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"),
+                               geometry=(s == "run-all"))
         atomic_write_text(ARTIFACTS / f"{s}.md", header(TITLES[s], argv) + body)
         print(header(TITLES[s], argv) + body, flush=True)
     atomic_write_text(args.out, assemble())
