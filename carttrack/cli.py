@@ -8,6 +8,7 @@ import os
 import sys
 from pathlib import Path
 
+from . import cli_maps
 from .errors import CarttrackError
 
 log = logging.getLogger("carttrack")
@@ -67,17 +68,21 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="localize and track one video end to end")
-    p.add_argument("video", type=_video_id, metavar="VIDEO", help="video number, e.g. 4")
-    p.add_argument("--out", type=Path, default=None, help="trajectory CSV (default: trajectory_VIDEO.csv)")
+    p.add_argument("video", type=_video_id, metavar="VIDEO", nargs="?", default=None,
+                   help="video number of the dataset, e.g. 4 (or --map with --frames for new footage)")
+    p.add_argument("--out", type=Path, default=None, help="trajectory file (default: trajectory_VIDEO.csv, .tum with "
+                   "--format tum)")
     p.add_argument("--localizer", choices=LOCALIZER_NAMES, default="cnn")
     p.add_argument("--tracker", choices=TRACKER_NAMES, default=_default_tracker(TRACKER_NAMES))
-    p.add_argument("--k", type=_positive_int, default=10, help="candidates per frame (default 10)")
+    p.add_argument("--k", type=_positive_int, default=None, help="candidates per frame (default 10; with --map: "
+                   "the map's)")
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML (default: configs/TRACKER.toml)")
     p.add_argument("--plot", type=Path, default=None, help="also draw the trajectory to this PNG "
                    "(on the synthetic store: drawn by default beside --out)")
     p.add_argument("--no-plot", action="store_true", help="no plot, even on the synthetic store")
     p.add_argument("--synthetic-size", choices=("small", "default"), default="default",
                    help="size of the built-in synthetic store used when no dataset is given")
+    cli_maps.add_run_options(p)  # storemap (issue 14): --map, --frames, --every, --format
     _verify_args(p)
     _common(p)
 
@@ -102,10 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML")
     p.add_argument("--map-data", type=Path, default=None,
                    help="optional EgoCart-style dataset whose labelled poses give the store map prior")
+    cli_maps.add_format(p, "input (tum: also from a .tum/.txt IN) and output trajectory")  # storemap (issue 14)
     _common(p, data=False)
 
     p = sub.add_parser("lowerbound", help="Table I: optimal-nearest-neighbour errors, leave-one-video-out")
     _common(p)
+    cli_maps.add_parsers(sub, _common, _verify_args, TRACKER_NAMES, _default_tracker(TRACKER_NAMES))  # issue 14
     return ap
 
 
@@ -182,9 +189,14 @@ def cmd_run(args) -> int:
     from .cache import default_cache_dir
     from .evaluation import error_stats, format_stats
     from .experiment import calibration_note
-    from .io import write_trajectory
+    from .io import write_trajectory_as
     from .pipeline import run_video
-    out = args.out or Path(f"trajectory_{args.video}.csv")
+    if args.map is not None or args.frames is not None or args.every is not None:  # storemap (issue 14)
+        return cli_maps.cmd_run_map(args, _check_outputs, _check_tracker_options, _dataset, _plot_map_run)
+    if args.video is None:
+        raise CarttrackError("give VIDEO (a video number of --data), or --map STORE.ctmap --frames PATH")
+    args.k = 10 if args.k is None else args.k
+    out = args.out or Path(f"trajectory_{args.video}.{'tum' if args.format == 'tum' else 'csv'}")
     cache = args.cache or default_cache_dir()
     _check_outputs([("trajectory", out), ("plot", args.plot)], [("cache folder", cache)])
     _check_tracker_options(args.tracker, args.config, args.k, args.localizer)
@@ -195,7 +207,7 @@ def cmd_run(args) -> int:
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress, verify=False if args.no_verify else None,
                     verify_config=args.verify_config)
-    write_trajectory(out, res.trajectory)
+    write_trajectory_as(out, res.trajectory, args.format)
     ev = res.measurements.evidence
     verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "
                 f"candidate, {100 * ev.refined.mean():.1f}% refined from bearings)")
@@ -309,11 +321,12 @@ def cmd_lowerbound(args) -> int:
 def cmd_smooth(args) -> int:
     import numpy as np
     from .data import load_dataset
-    from .io import read_predictions, write_trajectory
+    from .io import TUM_SUFFIXES, read_predictions, read_tum_predictions, write_trajectory_as
     from .trackers import StoreContext, make_tracker
     _check_outputs([("trajectory", args.out)])
     _check_tracker_options(args.tracker, args.config, None)
-    meas = read_predictions(args.input)
+    tum_in = args.format == "tum" or args.input.suffix.lower() in TUM_SUFFIXES  # storemap (issue 14)
+    meas = read_tum_predictions(args.input) if tum_in else read_predictions(args.input)
     if args.tracker != "none":
         from .config import load_config
         top_k = load_config(args.tracker, args.config).measurement.top_k
@@ -330,14 +343,32 @@ def cmd_smooth(args) -> int:
     else:
         ctx = StoreContext(np.zeros((0, 2)), np.zeros(0), [], args.config, args.seed)
     traj = make_tracker(args.tracker, ctx).track(meas)
-    write_trajectory(args.out, traj)
-    print(f"{args.input}: {len(meas)} frames, up to {meas.k} candidates each; tracker={args.tracker}"
+    write_trajectory_as(args.out, traj, args.format)
+    print(f"{args.input}{' (TUM)' if tum_in else ''}: {len(meas)} frames, up to {meas.k} candidates each; "
+          f"tracker={args.tracker}"
           f"{'' if args.map_data is None else f', map from {args.map_data}'}")
     print(f"trajectory written to {args.out}")
     return 0
 
 
-COMMANDS = {"run": cmd_run, "smooth": cmd_smooth, "evaluate": cmd_evaluate, "lowerbound": cmd_lowerbound}
+def _plot_map_run(path, res, truth_pos_m, title) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from .plot import plot_trajectory, save_figure
+    fig, ax = plt.subplots(figsize=(10, 5))
+    plot_trajectory(ax, res.trajectory, truth_pos_m, np.concatenate([v.pos_m for v in res.reference]),
+                    ellipses_every=15 if res.trajectory.cov is not None else 0)
+    ax.set_title(title)
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+COMMANDS = {"run": cmd_run, "smooth": cmd_smooth, "evaluate": cmd_evaluate, "lowerbound": cmd_lowerbound,
+            # storemap (issue 14)
+            "map": lambda a: cli_maps.cmd_map(a, _check_outputs, _dataset),
+            "batch": lambda a: cli_maps.cmd_batch(a, _check_outputs, _check_tracker_options)}
 
 
 def main(argv=None) -> int:

@@ -266,3 +266,117 @@ def read_trajectory(path: str | Path) -> Trajectory:
     if m.k != 1:
         raise DataError(path, f"a trajectory has one row per frame; this file has up to {m.k} ranks")
     return m.best()
+
+
+# --- TUM trajectories (storemap) ------------------------------------------------------------
+#
+# The TUM RGB-D trajectory format, as evo (``evo_ape tum ...``) reads it: one pose per
+# line, ``timestamp tx ty tz qx qy qz qw``, fields separated by spaces, lines starting
+# with ``#`` are comments. carttrack writes z = 0 and the heading as a rotation about +z
+# (``qx = qy = 0, qz = sin(theta/2), qw = cos(theta/2)``), every number as the shortest
+# text that reads back exactly, after one comment line naming the columns.
+# :func:`read_tum` is strict: exactly 8 numeric fields per line, finite, ``|t| <=
+# T_LIMIT_S``, ``|x|, |y|, |z| <= COORD_LIMIT_M``, a unit quaternion (within UNIT_TOL),
+# a floor pose (the rotation tilts +z by at most TUM_MAX_TILT_DEG; heading = the yaw of
+# the rotation's x axis on the floor; z is not used), timestamps strictly increasing,
+# at least one pose. The timestamp's text names each frame. Round trip:
+# :func:`read_tum` of :func:`write_tum` gives t, x, y exactly and theta to 1e-12 rad.
+
+TRAJECTORY_FORMATS = ("csv", "tum")
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw (carttrack: z = 0, heading as a rotation about +z)"
+TUM_MAX_TILT_DEG = 10.0
+TUM_SUFFIXES = (".tum", ".txt")
+
+
+def write_tum(path: str | Path, traj: Trajectory) -> Path:
+    """Write ``traj`` as a TUM trajectory file atomically (see above)."""
+    far = ~(np.abs(traj.pos_m) <= COORD_LIMIT_M).all(axis=1)
+    if far.any():
+        i = int(np.argmax(far))
+        raise CarttrackError(f"{path}: not written: frame {traj.names[i]} is at ({traj.pos_m[i, 0]:.4g}, "
+                             f"{traj.pos_m[i, 1]:.4g}) m, beyond the +-{COORD_LIMIT_M:g} m that a trajectory "
+                             "file may hold (the tracker diverged)")
+    half = 0.5 * np.asarray(traj.heading_rad, float)
+    lines = [TUM_HEADER]
+    for t, (x, y), qz, qw in zip(traj.t_s, traj.pos_m, np.sin(half), np.cos(half)):
+        lines.append(" ".join((_num(t), _num(x), _num(y), "0.0", "0.0", "0.0", _num(qz), _num(qw))))
+    return atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def write_trajectory_as(path: str | Path, traj: Trajectory, fmt: str = "csv") -> Path:
+    """``write_trajectory`` (csv) or :func:`write_tum` (tum)."""
+    if fmt == "csv":
+        return write_trajectory(path, traj)
+    if fmt == "tum":
+        return write_tum(path, traj)
+    raise ValueError(f"unknown trajectory format {fmt!r}; choose from {', '.join(TRAJECTORY_FORMATS)}")
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """Read a TUM trajectory file (strict; see above) as a :class:`Trajectory`."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(path, f"cannot read file: {e}") from None
+    names, ts, pos, head = [], [], [], []
+    for lineno, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        fields = s.split()
+        if len(fields) != 8:
+            hint = " (comma-separated? TUM fields are separated by spaces)" if "," in s else ""
+            raise DataError(path, f"TUM line has {len(fields)} fields; expected 8: timestamp tx ty tz qx qy qz qw"
+                            + hint, line=lineno)
+        try:
+            v = [float(f) for f in fields]
+        except ValueError:
+            bad = next(f for f in fields if not _is_float(f))
+            raise DataError(path, f"TUM field is not a number: {short_repr(bad, 30)}", line=lineno) from None
+        if not all(math.isfinite(x) for x in v):
+            raise DataError(path, "TUM line has a NaN or infinite value", line=lineno)
+        t, x, y, z, qx, qy, qz, qw = v
+        if abs(t) > T_LIMIT_S:
+            raise DataError(path, f"timestamp out of range: |t| must be at most {T_LIMIT_S:g} s", line=lineno)
+        if max(abs(x), abs(y), abs(z)) > COORD_LIMIT_M:
+            raise DataError(path, f"position out of range: |tx|, |ty|, |tz| must be at most {COORD_LIMIT_M:g} m",
+                            line=lineno)
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if abs(n - 1.0) > UNIT_TOL:
+            raise DataError(path, f"quaternion (qx qy qz qw) has norm {n:.4g}; it must be a unit quaternion "
+                            f"(within {UNIT_TOL})", line=lineno)
+        qx, qy, qz, qw = qx / n, qy / n, qz / n, qw / n
+        r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, r22))))
+        if tilt > TUM_MAX_TILT_DEG:
+            raise DataError(path, f"not a floor pose: the rotation tilts +z by {tilt:.1f} deg (at most "
+                            f"{TUM_MAX_TILT_DEG:g}: carttrack reads 3-DOF poses, heading about +z)", line=lineno)
+        if ts and t <= ts[-1]:
+            what = "duplicate" if t == ts[-1] else "unsorted"
+            raise DataError(path, f"{what} timestamp {t:.10g}: timestamps must increase from line to line "
+                            f"(previous {ts[-1]:.10g})", line=lineno)
+        names.append(fields[0])
+        ts.append(t)
+        pos.append((x, y))
+        head.append(math.atan2(2.0 * (qx * qy + qw * qz), 1.0 - 2.0 * (qy * qy + qz * qz)))
+    if not ts:
+        raise DataError(path, "no poses: expected lines 'timestamp tx ty tz qx qy qz qw'")
+    return Trajectory(tuple(names), np.array(ts), np.array(pos, float).reshape(-1, 2), np.array(head),
+                      source=f"file:{path.name}:tum")
+
+
+def _is_float(s: str) -> bool:
+    try:
+        float(s)
+    except ValueError:
+        return False
+    return True
+
+
+def read_tum_predictions(path: str | Path) -> Measurements:
+    """A TUM file as one candidate per frame (score 0), for ``carttrack smooth``."""
+    tr = read_tum(path)
+    n = len(tr)
+    return Measurements(tr.names, tr.t_s, tr.pos_m[:, None, :].copy(), tr.heading_rad[:, None].copy(),
+                        np.zeros((n, 1)), np.ones((n, 1), bool), None, None, tr.source)
