@@ -18,7 +18,7 @@ Ray is started for the batch unless ``address`` names a cluster (then the map, t
 frames and the output folder must be at the same paths on every node). Without Ray
 (or with ``in_process``) the videos run one after another in this process.
 
-Resumable: beside each output the worker writes ``DIR/.<id>.done.json`` (after the
+Resumable: beside each output the worker writes ``DIR/.<id>.csv.done.json`` (``.tum.done.json``) (after the
 output, atomically) with the run's key (the map's id, the run settings and a hash of
 the frames' names, bytes and times) and the output's sha256; a video whose record has
 the same key and whose output still has that sha256 is skipped. A video that fails
@@ -150,8 +150,9 @@ def output_path(out_dir: Path, item_id: str, fmt: str) -> Path:
     return Path(out_dir) / f"{item_id}.{'tum' if fmt == 'tum' else 'csv'}"
 
 
-def record_path(out_dir: Path, item_id: str) -> Path:
-    return Path(out_dir) / f".{item_id}.done.json"
+def record_path(out_dir: Path, item_id: str, fmt: str) -> Path:
+    """The resume record of one output file."""
+    return Path(out_dir) / f".{output_path(out_dir, item_id, fmt).name}.done.json"
 
 
 def run_key(map_id: str, settings: Settings, fingerprint: str) -> str:
@@ -160,7 +161,7 @@ def run_key(map_id: str, settings: Settings, fingerprint: str) -> str:
 
 def done_record(out_dir: Path, item: Item, fmt: str, key: str) -> dict | None:
     """The earlier result of ``item`` when it can be reused, else None."""
-    rp, op = record_path(out_dir, item.id), output_path(out_dir, item.id, fmt)
+    rp, op = record_path(out_dir, item.id, fmt), output_path(out_dir, item.id, fmt)
     if not rp.is_file() or not op.is_file():
         return None
     try:
@@ -250,7 +251,7 @@ class BatchWorker:
             write_trajectory_as(out, res.trajectory, s.fmt)
             row.update(figs, status="ok", output=str(out))
             row["seconds"] = time.perf_counter() - t0
-            atomic_write_text(record_path(self.out_dir, item.id), json.dumps(
+            atomic_write_text(record_path(self.out_dir, item.id, s.fmt), json.dumps(
                 {"key": key, "status": "ok", "output_sha256": file_sha256(out), "row": row}, indent=1))
         except CarttrackError as e:
             row["error"] = str(e)
@@ -311,7 +312,12 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
     rows: dict[str, dict] = {}
     todo: list[tuple[Item, str]] = []
     for it in items:
-        key = run_key(smap.map_id, settings, frames_fingerprint(it.frames, settings.every))
+        try:
+            key = run_key(smap.map_id, settings, frames_fingerprint(it.frames, settings.every))
+        except (DataError, OSError) as e:  # this video fails, the others go on
+            rows[it.id] = {"id": it.id, "frames": str(it.frames), "status": "failed", "seconds": 0.0,
+                           "error": " ".join(str(e).split())}
+            continue
         rec = done_record(out_dir, it, settings.fmt, key)
         if rec is not None:
             row = dict(rec.get("row") or {})
@@ -324,8 +330,9 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
         if address is not None or (workers or 1) > 1:
             raise CarttrackError("--address and --workers need Ray, which is not installed: "
                                  "pip install 'carttrack[ray]' (or leave them out to run in this process)")
-        notify(f"ray is not installed: running the {len(todo)} video(s) one after another in this process "
-               "(pip install 'carttrack[ray]' for parallel workers)")
+        if todo:
+            notify(f"ray is not installed: running the {len(todo)} video(s) one after another in this process "
+                   "(pip install 'carttrack[ray]' for parallel workers)")
     n_workers = 1 if not use_ray else max(1, min(workers or (os.cpu_count() or 1), max(len(todo), 1)))
     if threads is None:
         threads = max(1, (os.cpu_count() or 1) // n_workers) if address is None else 1

@@ -114,13 +114,13 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
     from .experiment import calibration_note
     from .io import write_trajectory_as
     from .storemap import MapRunner, plausibility
+    if args.every is not None and args.frames is None:
+        raise CarttrackError("--every applies to --frames only")
     if args.map is None:
         raise CarttrackError("--frames needs --map STORE.ctmap (the store to localize against)")
     if (args.video is None) == (args.frames is None):
         raise CarttrackError("with --map give either VIDEO (of --data) or --frames PATH, not both" if args.video
                              is not None else "with --map give --frames PATH (or a VIDEO of --data)")
-    if args.every is not None and args.frames is None:
-        raise CarttrackError("--every applies to --frames only")
     if args.localizer != "cnn":
         raise CarttrackError(f"--localizer {args.localizer}: a store map holds the cnn retrieval index")
     stem = f"trajectory_{args.video}" if args.video is not None else f"trajectory_{args.frames.stem or 'frames'}"
