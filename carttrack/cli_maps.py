@@ -50,7 +50,7 @@ def add_parsers(sub, common, verify_args, tracker_names, default_tracker) -> Non
     common(b)
     i = msub.add_parser("info", help="check a store map and describe it")
     i.add_argument("map", type=Path, metavar="STORE.ctmap")
-    common(i, data=False)
+    i.add_argument("-v", "--verbose", action="store_true", help="log to stderr")  # reads nothing else: no --cache
 
     p = sub.add_parser("batch", help="localize many videos against one store map (on Ray when installed)")
     p.add_argument("manifest", type=Path, metavar="MANIFEST.csv", help="header id,frames[,truth]; one video per row")
