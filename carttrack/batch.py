@@ -221,6 +221,7 @@ class BatchWorker:
         t0 = time.perf_counter()
         self.map = StoreMap.load(map_path)
         self.runner = MapRunner(self.map, Path(cache_dir) if cache_dir else None, settings.seed, threads=threads)
+        self.runner.warm_up(settings.tracker, settings.config_path)  # imports and the ONNX session now, not in the first video
         self.load_s = time.perf_counter() - t0
         self.out_dir = Path(out_dir)
         self.settings = settings
@@ -305,15 +306,15 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
     from tqdm.auto import tqdm
 
     from .cache import ensure_dir
-    from .storemap import StoreMap
+    from .storemap import StoreMap, read_map_manifest
     t_start = time.perf_counter()
-    smap = StoreMap.load(map_path)  # checks the map before any work (a worker reloads it)
+    map_id = read_map_manifest(map_path)["map_id"]  # enough to see which outputs are current
     ensure_dir(out_dir, "output folder")
     rows: dict[str, dict] = {}
     todo: list[tuple[Item, str]] = []
     for it in items:
         try:
-            key = run_key(smap.map_id, settings, frames_fingerprint(it.frames, settings.every))
+            key = run_key(map_id, settings, frames_fingerprint(it.frames, settings.every))
         except (DataError, OSError) as e:  # this video fails, the others go on
             rows[it.id] = {"id": it.id, "frames": str(it.frames), "status": "failed", "seconds": 0.0,
                            "error": " ".join(str(e).split())}
@@ -325,6 +326,8 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
             rows[it.id] = row
         else:
             todo.append((it, key))
+    if todo:
+        StoreMap.load(map_path)  # the whole map checked once before any work (one error line if damaged)
     use_ray = not in_process and ray_available()
     if not in_process and not use_ray:
         if address is not None or (workers or 1) > 1:

@@ -137,57 +137,78 @@ def map_id_of(entries: dict) -> str:
     return stable_hash(sorted((n, e["sha256"]) for n, e in entries.items()))
 
 
-def read_map_components(path: str | Path) -> tuple[dict, dict[str, Component]]:
-    """The manifest and the components of the store map at ``path``, every check of the
-    module doc applied; a :class:`DataError` (file + rule) for the first that fails."""
-    path = Path(path)
+def _open_map(path: Path) -> zipfile.ZipFile:
     if not path.exists():
         raise DataError(path, "store map does not exist")
     if not path.is_file():
         raise DataError(path, "store map is not a file (a .ctmap written by `carttrack map build`)")
     try:
-        z = zipfile.ZipFile(path)
+        return zipfile.ZipFile(path)
     except zipfile.BadZipFile:
         raise DataError(path, "not a carttrack store map: not a ZIP archive (a .ctmap is written by "
                         "`carttrack map build`)") from None
     except OSError as e:
         raise DataError(path, f"cannot read store map: {e.strerror or e}") from None
+
+
+def _checked_manifest(path: Path, z: zipfile.ZipFile) -> dict:
+    """The manifest of an open map: format, version and component table checked."""
+    try:
+        raw = z.read(MANIFEST)
+    except KeyError:
+        raise DataError(path, f"not a carttrack store map: no {MANIFEST} in the archive") from None
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        raise DataError(path, f"damaged store map: {MANIFEST} cannot be read ({e})") from None
+    try:
+        manifest = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        raise DataError(path, f"damaged store map: {MANIFEST} is not valid JSON ({e})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise DataError(path, f"not a carttrack store map: {MANIFEST} does not say format {FORMAT!r}")
+    ver = manifest.get("version")
+    if not isinstance(ver, int) or isinstance(ver, bool) or ver < 1:
+        raise DataError(path, f"damaged store map: format version {ver!r} is not a positive integer")
+    if ver > VERSION:
+        raise DataError(path, f"store map format version {ver} is newer than this carttrack reads "
+                        f"({VERSION}); made by carttrack {manifest.get('carttrack_version', '?')}: upgrade "
+                        "carttrack or rebuild the map")
+    entries = manifest.get("components")
+    if not isinstance(entries, dict):
+        raise DataError(path, f"damaged store map: {MANIFEST} has no components table")
+    for name in REQUIRED:
+        if name not in entries:
+            raise DataError(path, f"incomplete store map: component {name!r} is missing "
+                            f"(a version-{VERSION} map has {', '.join(REQUIRED)})")
+    for name, e in entries.items():
+        if name not in REQUIRED and isinstance(e, dict) and e.get("required"):
+            raise DataError(path, f"store map needs a newer carttrack: required component {name!r} is "
+                            "unknown to this version")
+        if not isinstance(e, dict) or not isinstance(e.get("file"), str) or not isinstance(e.get("sha256"), str):
+            raise DataError(path, f"damaged store map: manifest entry of component {name!r} lacks file/sha256")
+    if manifest.get("map_id") != map_id_of(entries):
+        raise DataError(path, "damaged store map: map_id does not match the components' checksums")
+    return manifest
+
+
+def read_map_manifest(path: str | Path) -> dict:
+    """Only the manifest (format, version, components table and map_id checked; the
+    components themselves are not read: cheap, e.g. to see whether outputs are current)."""
+    path = Path(path)
+    with _open_map(path) as z:
+        return _checked_manifest(path, z)
+
+
+def read_map_components(path: str | Path) -> tuple[dict, dict[str, Component]]:
+    """The manifest and the components of the store map at ``path``, every check of the
+    module doc applied; a :class:`DataError` (file + rule) for the first that fails."""
+    path = Path(path)
+    z = _open_map(path)
     with z:
-        try:
-            raw = z.read(MANIFEST)
-        except KeyError:
-            raise DataError(path, f"not a carttrack store map: no {MANIFEST} in the archive") from None
-        except (zipfile.BadZipFile, OSError, EOFError) as e:
-            raise DataError(path, f"damaged store map: {MANIFEST} cannot be read ({e})") from None
-        try:
-            manifest = json.loads(raw.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError) as e:
-            raise DataError(path, f"damaged store map: {MANIFEST} is not valid JSON ({e})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-            raise DataError(path, f"not a carttrack store map: {MANIFEST} does not say format {FORMAT!r}")
-        ver = manifest.get("version")
-        if not isinstance(ver, int) or isinstance(ver, bool) or ver < 1:
-            raise DataError(path, f"damaged store map: format version {ver!r} is not a positive integer")
-        if ver > VERSION:
-            raise DataError(path, f"store map format version {ver} is newer than this carttrack reads "
-                            f"({VERSION}); made by carttrack {manifest.get('carttrack_version', '?')}: upgrade "
-                            "carttrack or rebuild the map")
-        entries = manifest.get("components")
-        if not isinstance(entries, dict):
-            raise DataError(path, f"damaged store map: {MANIFEST} has no components table")
-        for name in REQUIRED:
-            if name not in entries:
-                raise DataError(path, f"incomplete store map: component {name!r} is missing "
-                                f"(a version-{VERSION} map has {', '.join(REQUIRED)})")
-        for name, e in entries.items():
-            if name not in REQUIRED and isinstance(e, dict) and e.get("required"):
-                raise DataError(path, f"store map needs a newer carttrack: required component {name!r} is "
-                                "unknown to this version")
+        manifest = _checked_manifest(path, z)
+        entries = manifest["components"]
         comps = {}
         members = set(z.namelist())
         for name, e in entries.items():
-            if not isinstance(e, dict) or not isinstance(e.get("file"), str) or not isinstance(e.get("sha256"), str):
-                raise DataError(path, f"damaged store map: manifest entry of component {name!r} lacks file/sha256")
             if e["file"] not in members:
                 raise DataError(path, f"incomplete store map: file {e['file']} of component {name!r} is missing")
             try:
@@ -203,8 +224,6 @@ def read_map_components(path: str | Path) -> tuple[dict, dict[str, Component]]:
                 raise DataError(path, f"damaged store map: component {name!r} is not a numpy archive ({err})") \
                     from None
             comps[name] = Component(dict(e.get("meta") or {}), arrays, bool(e.get("required", name in REQUIRED)))
-        if manifest.get("map_id") != map_id_of(entries):
-            raise DataError(path, "damaged store map: map_id does not match the components' checksums")
     return manifest, comps
 
 
@@ -567,6 +586,14 @@ class MapRunner:
             if stable_hash(lf_meta) != stable_hash(self.geometry.store.extractor.params):
                 raise DataError(where, "the store map's local features were extracted with other SIFT settings "
                                 "than its verify config gives: damaged or foreign map")
+
+    def warm_up(self, tracker: str = "smoother", config_path: Path | None = None) -> None:
+        """Do the one-time work of a first run now (the CNN's ONNX session, the tracker's
+        imports), so that a worker's per-video time is the video's."""
+        self.localizer.store.extractor.session()
+        if tracker not in ("none", "tc"):
+            from .trackers import make_tracker
+            make_tracker(tracker, self.context(config_path))  # also fits the measurement model (memoised)
 
     def _verify(self, meas: Measurements, video: Video) -> Measurements:
         query = self.geometry.store.video_features(video)

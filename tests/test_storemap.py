@@ -520,3 +520,19 @@ def test_batch_on_local_ray(store, tmp_path):
     assert (tmp_path / "ray" / "v3.csv").read_bytes() == (tmp_path / "inproc" / "v3.csv").read_bytes()
     again = run_batch(items, store["map"], tmp_path / "ray", Settings(), store["cache"], workers=1, threads=1)
     assert {r["id"]: r["status"] for r in again.rows} == {"v3": "skipped", "bad": "failed"}
+
+
+def test_batch_damaged_map_one_line_error_before_work(store, tmp_path):
+    bad = tmp_path / "bad.ctmap"
+    with zipfile.ZipFile(store["map"]) as z:
+        data = bytearray(z.read("index.npz"))
+    data[100] ^= 0xFF
+    _rewrite(store["map"], bad, replace={"index.npz": bytes(data)})
+    m = _manifest(store, tmp_path, [("v3", store["frames"], "")])
+    p = subprocess.run([sys.executable, "-m", "carttrack.cli", "batch", str(m), "--map", str(bad), "--out-dir",
+                        str(tmp_path / "o"), "--in-process", "--cache", str(store["cache"]), "--no-progress"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "component 'index' fails its sha256" in lines[0]
+    assert not (tmp_path / "o" / "v3.csv").exists()
