@@ -221,7 +221,7 @@ def throughput(args, ds, smap_path, cache, say) -> None:
         "local Ray started by the batch:")
     say()
     say("| workers x threads | wall (s) incl. Ray start | frames/s | s per video (worker side, mean) | "
-        "peak RSS of a worker (MiB) | map load in the worker (s) | load avg at start |")
+        "peak RSS of a worker (MiB) | map load + warm-up in the worker (s; the ONNX session and the tracker's calibration fit) | load avg at start |")
     say("|---|---|---|---|---|---|---|")
     for w, (r, wall, la, _) in res.items():
         secs = [float(x["seconds"]) for x in r.rows if x["status"] == "ok"]
@@ -253,8 +253,8 @@ def throughput(args, ds, smap_path, cache, say) -> None:
     say(f"Overhead, warm cache (features, SIFT and verification cached; what is left is the tracker, the I/O and "
         f"the batch): through Ray with 1 worker {ray_wall:.1f} s wall for {len(items)} videos, of which "
         f"{sum(ray_secs):.1f} s inside the videos ({np.mean(ray_secs):.2f} s each) and {fixed:.1f} s fixed (Ray "
-        f"start, actor start, map load, the driver's frame hashing); the same videos directly in this process "
-        f"({direct_start:.1f} s to load the map): {np.mean(direct):.2f} s each. Per-video overhead of the batch "
+        f"start, actor start, map load and warm-up, the driver's checks and frame hashing); the same videos "
+        f"directly in this process ({direct_start:.1f} s to load the map and warm up): {np.mean(direct):.2f} s each. Per-video overhead of the batch "
         f"(Ray dispatch + resume records + summary): {np.mean(ray_secs) - np.mean(direct):+.2f} s on the worker "
         f"side, {(ray_wall - sum(direct) - direct_start) / len(items):+.2f} s per video overall including the "
         "fixed start spread over these few videos.")

@@ -536,3 +536,22 @@ def test_batch_damaged_map_one_line_error_before_work(store, tmp_path):
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "component 'index' fails its sha256" in lines[0]
     assert not (tmp_path / "o" / "v3.csv").exists()
+
+
+def test_cli_run_map_on_a_video_file(store, tmp_path, capsys):
+    """New footage as a video file: decoded (every 2nd frame), times from the stream, tracked, TUM out."""
+    import cv2
+
+    from carttrack.io import read_tum
+    path = tmp_path / "cart.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 3.0, (256, 144))
+    for p in sorted((store["ds"] / "images").glob("3L*.jpg")):
+        w.write(cv2.imread(str(p)))
+    w.release()
+    out = tmp_path / "v.tum"
+    assert main(["run", "--map", str(store["map"]), "--frames", str(path), "--every", "2", "--format", "tum",
+                 "--out", str(out), "--cache", str(store["cache"]), "--no-progress"]) == 0
+    tr = read_tum(out)
+    assert len(tr) == 6
+    np.testing.assert_allclose(tr.t_s, np.arange(6) * 2 / 3.0, atol=1e-3)
+    assert "every 2 frame(s), times from the stream" in capsys.readouterr().out
