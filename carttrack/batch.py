@@ -336,9 +336,13 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
         if todo:
             notify(f"ray is not installed: running the {len(todo)} video(s) one after another in this process "
                    "(pip install 'carttrack[ray]' for parallel workers)")
-    n_workers = 1 if not use_ray else max(1, min(workers or (os.cpu_count() or 1), max(len(todo), 1)))
-    if threads is None:
-        threads = max(1, (os.cpu_count() or 1) // n_workers) if address is None else 1
+    if address is not None and use_ray:  # a cluster: by default one 1-thread worker per CPU of the cluster
+        threads = threads or 1
+        n_workers = workers
+    else:
+        n_workers = 1 if not use_ray else max(1, min(workers or (os.cpu_count() or 1), max(len(todo), 1)))
+        if threads is None:
+            threads = max(1, (os.cpu_count() or 1) // n_workers)
     info: list[dict] = []
     bar = tqdm(total=len(items), initial=len(items) - len(todo), desc="videos", unit="video", disable=not progress)
     try:
@@ -350,13 +354,14 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
                 bar.update(1)
             info[-1] = w.info()
         elif todo:
-            info = _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, threads, rows, bar)
+            info, n_workers = _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, threads,
+                                       rows, bar)
     finally:
         bar.close()
         ordered = [rows[it.id] for it in items if it.id in rows]
         write_summary(Path(out_dir) / "summary.csv", ordered)
     mode = "in-process" if not use_ray else (f"ray {address}" if address else "local ray")
-    return BatchResult(ordered, mode, n_workers, time.perf_counter() - t_start, info)
+    return BatchResult(ordered, mode, n_workers or 0, time.perf_counter() - t_start, info)
 
 
 def _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, threads, rows, bar) -> list[dict]:
@@ -371,7 +376,10 @@ def _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, t
         ray.init(address=address, **kw)
         started = True
     try:
-        Actor = ray.remote(num_cpus=threads if address is None else 1)(BatchWorker)
+        if n_workers is None:
+            cpus = int(ray.cluster_resources().get("CPU", 1))
+            n_workers = max(1, min(cpus // threads, len(todo)))
+        Actor = ray.remote(num_cpus=threads)(BatchWorker)
         args = (str(Path(map_path).resolve()), str(Path(out_dir).resolve()), settings,
                 str(Path(cache_dir).resolve()) if cache_dir else None, threads)
         actors = [Actor.options(runtime_env={"env_vars": env}).remote(*args) for _ in range(n_workers)]
@@ -402,7 +410,7 @@ def _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, t
                 infos.append(ray.get(a.info.remote()))
             except ray.exceptions.RayError:
                 pass
-        return infos
+        return infos, n_workers
     finally:
         if started:
             ray.shutdown()
