@@ -555,3 +555,20 @@ def test_cli_run_map_on_a_video_file(store, tmp_path, capsys):
     assert len(tr) == 6
     np.testing.assert_allclose(tr.t_s, np.arange(6) * 2 / 3.0, atol=1e-3)
     assert "every 2 frame(s), times from the stream" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--videos", "1,3"], "video 3 is unlabelled"),
+    (["--videos", "1,1"], "names a video twice"),
+    (["--videos", "1,9"], "no video 9 in this dataset"),
+    (["--videos", "1,x"], "--videos must be comma-separated numbers"),
+])
+def test_map_build_errors(store, tmp_path, extra, message):
+    out = tmp_path / "m.ctmap"
+    p = subprocess.run([sys.executable, "-m", "carttrack.cli", "map", "build", "--data", str(store["ds"]), "--out",
+                        str(out), "--cache", str(store["cache"]), "--no-progress"] + extra,
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and message in lines[0], p.stderr
+    assert not out.exists()
