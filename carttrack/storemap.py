@@ -36,7 +36,12 @@ arrays, no pickled objects) per *component*::
                            pairs [{video, source, evidence}], verify. The trackers fit
                            their measurement model from it at run time, for the
                            tracker and config of that run, exactly as a run on the
-                           dataset does.
+                           dataset does; a pair's visual odometry, when it has one,
+                           as ``p<i>_odometry_<field>``.
+    odometry.npz           (optional; no arrays) meta: the visual odometry's camera,
+                           its sigma calibration on the reference videos and its config
+                           (:func:`visual_odometry_from_map` estimates a query's
+                           odometry from it without the reference images).
 
 ``provenance`` records the command's settings (videos, localizer, index, k, seed,
 verification on/off and its config and hash, the CNN and SIFT parameter hashes) and
@@ -320,10 +325,7 @@ class StoreMap:
                                lf["keypoints_px"], lf["descriptors"])
 
     def camera(self):
-        from .geometry.camera import PinholeCamera
-        d = dict(self.components["camera"].meta["camera"])
-        d["size_wh"] = tuple(d["size_wh"])
-        return PinholeCamera(**d)
+        return _camera_from_meta(self.components["camera"].meta["camera"])
 
     def verify_config(self):
         from .config import parse_config
@@ -396,6 +398,7 @@ def index_from_component(comp: Component, reference: list[Video], where=None):
 
 
 _MEAS_FIELDS = ("t_s", "pos_m", "heading_rad", "score", "valid")
+ODOMETRY_FIELDS = ("dtheta_rad", "sigma_theta_rad", "dpos_m", "sigma_xy_m", "dir_rad", "sigma_dir_rad")
 
 
 def pairs_component(pairs: list[tuple[Measurements, Video]], verify: bool) -> Component:
@@ -411,10 +414,12 @@ def pairs_component(pairs: list[tuple[Measurements, Video]], verify: bool) -> Co
         if ev is not None:
             for f in ("inliers", "verified", "refined", "refined_cov"):
                 arrays[f"p{i}_evidence_{f}"] = getattr(ev, f)
-        if m.odometry is not None:
-            raise CarttrackError("calibration pairs with odometry: this map format version stores none "
-                                 "(add an odometry component)")
-        meta.append({"video": int(v.video_id), "source": m.source, "evidence": ev is not None, "names_of": "reference"})
+        od = m.odometry
+        if od is not None:
+            for f in ODOMETRY_FIELDS:
+                arrays[f"p{i}_odometry_{f}"] = getattr(od, f)
+        meta.append({"video": int(v.video_id), "source": m.source, "evidence": ev is not None,
+                     "odometry": None if od is None else od.source})
     return Component({"pairs": meta, "verify": bool(verify)}, arrays)
 
 
@@ -432,13 +437,75 @@ def pairs_from_component(comp: Component, reference: list[Video], where=None) ->
         if p.get("evidence"):
             ev = GeometricEvidence(*(a[f"p{i}_evidence_{f}"] for f in ("inliers", "verified", "refined",
                                                                        "refined_cov")))
+        od = None
+        if p.get("odometry") is not None:
+            from .odometry import Odometry
+            _need(where, "calibration", a, [f"p{i}_odometry_{f}" for f in ODOMETRY_FIELDS])
+            od = Odometry(*(a[f"p{i}_odometry_{f}"] for f in ODOMETRY_FIELDS), source=str(p["odometry"]))
         try:
             m = Measurements(tuple(v.names), *(a[f"p{i}_{f}"] for f in _MEAS_FIELDS), a.get(f"p{i}_cov"),
-                             a.get(f"p{i}_ref_index"), str(p.get("source", "")), ev)
+                             a.get(f"p{i}_ref_index"), str(p.get("source", "")), ev, od)
         except ValueError as e:
             raise DataError(where or "<store map>", f"damaged store map: calibration pair {i}: {e}") from None
         out.append((m, v))
     return out
+
+
+def _camera_meta(cam) -> dict:
+    d = {k: v for k, v in asdict(cam).items() if k != "info"}
+    d["size_wh"] = list(cam.size_wh)
+    return d
+
+
+def _camera_from_meta(d: dict):
+    from .geometry.camera import PinholeCamera
+    d = dict(d)
+    d["size_wh"] = tuple(d["size_wh"])
+    return PinholeCamera(**d)
+
+
+def odometry_component(reference: list[Video], cache_dir, odometry_config=None, progress: bool = False,
+                       seed: int = 0) -> Component:
+    """The visual odometry's camera and sigma calibration on ``reference`` (optional
+    component: what a run needs to estimate a query's odometry without the reference
+    images)."""
+    from .geometry.odometry import VisualOdometry
+    vo = VisualOdometry.from_file(odometry_config, cache_dir, progress, seed)
+    cam = vo.camera(reference)
+    cal = vo.calibration(reference, cam)
+    return Component({"camera": _camera_meta(cam), "calibration": json.loads(cal.to_json()),
+                      "config": asdict(vo.cfg)}, {}, required=False)
+
+
+def visual_odometry_from_map(smap: "StoreMap", cache_dir=None, progress: bool = False, seed: int = 0):
+    """A :class:`~carttrack.geometry.odometry.VisualOdometry` whose camera and sigmas for
+    the map's reference set are the map's (None when the map has no odometry component):
+    ``vo.estimate(video, smap.reference)`` then needs only the query's images."""
+    comp = smap.component("odometry")
+    if comp is None:
+        return None
+    from .config import parse_config
+    from .geometry.odometry import OdometryCalibration, VisualOdometry
+
+    class MapOdometry(VisualOdometry):
+        """The map's camera and calibration for the map's reference set; anything else as usual."""
+
+        def __init__(self, *args, **kw):
+            super().__init__(*args, **kw)
+            self.map_key = self._set_key(smap.reference)
+            self.map_camera = _camera_from_meta(comp.meta["camera"])
+            self.map_calibration = OdometryCalibration.from_json(json.dumps(comp.meta["calibration"]))
+
+        def camera(self, reference):
+            return self.map_camera if self._set_key(reference) == self.map_key else super().camera(reference)
+
+        def calibration(self, reference, camera=None):
+            if self._set_key(reference) == self.map_key:
+                return self.map_calibration
+            return super().calibration(reference, camera)
+
+    return MapOdometry(parse_config("odometry", comp.meta["config"], f"{smap.path} (map's odometry config)"),
+                       cache_dir, progress, seed)
 
 
 def concat_local_features(sets):
@@ -468,7 +535,8 @@ def reference_component(reference: list[Video], dataset_root) -> Component:
 
 def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None = None, localizer: str = "cnn",
                     k: int = 10, cache_dir: Path | None = None, seed: int = 0, verify: bool = True,
-                    verify_config: Path | None = None, progress: bool = False, index: str | None = None) -> dict:
+                    verify_config: Path | None = None, progress: bool = False, index: str | None = None,
+                    odometry_config: Path | None = None) -> dict:
     """Map the store from its labelled ``videos`` (default: every labelled video) and
     write it to ``out``; returns the manifest. The references, index, camera and
     calibration pairs are exactly those ``carttrack run`` builds for a query video
@@ -501,8 +569,7 @@ def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None 
     sets = [geo_for_features.store.video_features(v) for v in reference]
     lf = concat_local_features(sets)
     pairs = calibration_pairs(localizer, reference, cache_dir, k, seed, progress, geometry)
-    camera_meta = {k_: v for k_, v in asdict(cam).items() if k_ != "info"}
-    camera_meta["size_wh"] = list(cam.size_wh)
+    camera_meta = _camera_meta(cam)
     comps = {
         "reference": reference_component(reference, dataset.root),
         "index": index_component(loc.index, loc, k),
@@ -511,6 +578,7 @@ def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None 
                                      "keypoints_px": lf.keypoints_px, "descriptors": lf.descriptors}),
         "camera": Component({"camera": camera_meta, "info": cam.info}),
         "calibration": pairs_component(pairs, verify),
+        "odometry": odometry_component(reference, cache_dir, odometry_config, progress, seed),
     }
     provenance = {"videos": [v.video_id for v in reference], "localizer": localizer, "index": loc.index_spec.name,
                   "k": int(k), "seed": int(seed), "verify": bool(verify), "verify_config": asdict(vcfg),

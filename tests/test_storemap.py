@@ -43,7 +43,7 @@ def store(tmp_path_factory):
 def test_map_holds_every_component(store):
     from carttrack.storemap import REQUIRED, StoreMap
     m = StoreMap.load(store["map"])
-    assert set(REQUIRED) <= set(m.components)
+    assert set(REQUIRED) <= set(m.components) and "odometry" in m.components
     assert [v.video_id for v in m.reference] == [0, 1, 2] and m.n_frames == 36
     assert m.k == 10 and m.verify
     assert len(m.calibration_pairs()) == 3
@@ -107,7 +107,7 @@ def test_damaged_or_foreign_map_one_line_error(store, tmp_path, case, message):
         _rewrite(src, bad, replace={"calibration.npz": bytes(data)})
     elif case == "unknown_required":
         _rewrite(src, bad, lambda m: m["components"].__setitem__(
-            "odometry", {"file": "odometry.npz", "sha256": "0" * 64, "bytes": 0, "required": True, "meta": {}}))
+            "future", {"file": "future.npz", "sha256": "0" * 64, "bytes": 0, "required": True, "meta": {}}))
     with pytest.raises(DataError) as e:
         StoreMap.load(tmp_path / "nothing.ctmap" if case == "missing" else bad)
     assert message in str(e.value) and "\n" not in str(e.value)
@@ -119,7 +119,7 @@ def test_damaged_or_foreign_map_one_line_error(store, tmp_path, case, message):
 
 
 def test_unknown_optional_component_is_kept_and_ignored(store, tmp_path):
-    """A later component (e.g. an odometry calibration) is one more manifest entry."""
+    """A later component is one more manifest entry."""
     import hashlib
     import io
 
@@ -129,12 +129,12 @@ def test_unknown_optional_component_is_kept_and_ignored(store, tmp_path):
     data = buf.getvalue()
 
     def add(m):
-        m["components"]["odometry"] = {"file": "odometry.npz", "sha256": hashlib.sha256(data).hexdigest(),
-                                       "bytes": len(data), "required": False, "meta": {"what": "vo"}}
+        m["components"]["future"] = {"file": "future.npz", "sha256": hashlib.sha256(data).hexdigest(),
+                                     "bytes": len(data), "required": False, "meta": {"what": "vo"}}
         m["map_id"] = map_id_of(m["components"])
-    out = _rewrite(store["map"], tmp_path / "plus.ctmap", add, replace={"odometry.npz": data})
+    out = _rewrite(store["map"], tmp_path / "plus.ctmap", add, replace={"future.npz": data})
     m = StoreMap.load(out)
-    assert m.component("odometry").arrays["scale"][0] == 1.5
+    assert m.component("future").arrays["scale"][0] == 1.5
     assert len(m.calibration_pairs()) == 3
 
 
@@ -572,3 +572,43 @@ def test_map_build_errors(store, tmp_path, extra, message):
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0], p.stderr
     assert not out.exists()
+
+
+def test_map_visual_odometry_equals_the_dataset_references(tmp_path):
+    """The map's odometry component gives a query the visual odometry a run on the dataset
+    would (small synthetic store: rendered frames, so consecutive frames match)."""
+    from carttrack.data import load_dataset
+    from carttrack.geometry.odometry import VisualOdometry
+    from carttrack.storemap import StoreMap, build_store_map, visual_odometry_from_map
+    from carttrack.synthetic import SyntheticConfig, ensure_synthetic_store
+    root = ensure_synthetic_store(tmp_path, SyntheticConfig(size="small"), progress=False)
+    ds = load_dataset(root)
+    build_store_map(ds, tmp_path / "m.ctmap", cache_dir=tmp_path, verify=False)
+    m = StoreMap.load(tmp_path / "m.ctmap")
+    refs = [ds.video(v) for v in ds.labelled_ids]
+    query = ds.video(ds.blind_ids[0])
+    a = VisualOdometry.from_file(None, tmp_path).estimate(query, refs)
+    b = visual_odometry_from_map(m, tmp_path).estimate(query, m.reference)
+    assert np.isfinite(a.dtheta_rad).sum() > len(query) // 2
+    for f in ("dtheta_rad", "sigma_theta_rad", "dir_rad", "sigma_dir_rad"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+
+
+def test_calibration_pairs_with_odometry_round_trip():
+    from carttrack.data import Video
+    from carttrack.measurement import Measurements
+    from carttrack.odometry import Odometry
+    from carttrack.storemap import Component, pairs_component, pairs_from_component
+    n = 5
+    v = Video(2, [f"2L{i:06d}.jpg" for i in range(n)], np.arange(n), [], np.zeros((n, 2)), np.zeros(n))
+    od = Odometry.empty(n, "vo")
+    od = Odometry(np.r_[np.nan, 0.1, 0.2, np.nan, 0.3], np.r_[np.nan, 0.01, 0.01, np.nan, 0.02],
+                  od.dpos_m, od.sigma_xy_m, np.r_[np.nan, 0.0, 0.1, np.nan, np.nan],
+                  np.r_[np.nan, 0.05, 0.05, np.nan, np.nan], "vo")
+    m = Measurements(tuple(v.names), np.arange(n) / 3.0, np.zeros((n, 2, 2)), np.zeros((n, 2)), np.ones((n, 2)),
+                     np.ones((n, 2), bool), None, np.zeros((n, 2), int), "retrieval:x", None, od)
+    comp = pairs_component([(m, v)], verify=False)
+    (back, bv), = pairs_from_component(Component(comp.meta, comp.arrays), [v])
+    np.testing.assert_array_equal(back.odometry.dtheta_rad, od.dtheta_rad)
+    np.testing.assert_array_equal(back.odometry.sigma_dir_rad, od.sigma_dir_rad)
+    assert back.odometry.source == "vo" and bv is v
