@@ -360,8 +360,9 @@ def run_batch(items: list[Item], map_path: Path, out_dir: Path, settings: Settin
         bar.close()
         ordered = [rows[it.id] for it in items if it.id in rows]
         write_summary(Path(out_dir) / "summary.csv", ordered)
-    mode = "in-process" if not use_ray else (f"ray {address}" if address else "local ray")
-    return BatchResult(ordered, mode, n_workers or 0, time.perf_counter() - t_start, info)
+    mode = ("nothing to run" if not todo else "in-process" if not use_ray else
+            (f"ray {address}" if address else "local ray"))
+    return BatchResult(ordered, mode, (n_workers or 0) if todo else 0, time.perf_counter() - t_start, info)
 
 
 def _run_ray(todo, map_path, out_dir, settings, cache_dir, n_workers, address, threads, rows, bar) -> list[dict]:

@@ -111,7 +111,7 @@ def cmd_map(args, check_outputs, dataset_of) -> int:
 def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=None) -> int:
     """``run`` with ``--map`` (and ``--frames`` or a dataset VIDEO)."""
     from .cache import default_cache_dir
-    from .experiment import calibration_note
+    from .methods import Method, calibration_note
     from .io import write_trajectory_as
     from .storemap import MapRunner, plausibility
     if args.every is not None and args.frames is None:
@@ -155,14 +155,14 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
                 f"candidate, {100 * ev.refined.mean():.1f}% refined from bearings)")
     print(f"{label}: {len(res.trajectory)} frames, localizer=cnn tracker={args.tracker}, verification {verified}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)} (from the map)")
-    if args.tracker not in ("none", "tc"):
+    if Method.from_option("cnn", args.tracker).tracks:
         print("calibration: " + calibration_note("cnn"))
     figs = plausibility(res.trajectory, smap.ref_pos_m)
     print(f"plausibility: {100 * figs['fast_step_share']:.2f}% of steps faster than 2 m/s, "
           f"{100 * figs['off_map_share']:.2f}% of frames off the map")
     if truth is not None:
-        from .evaluation import error_stats, format_stats
-        print("errors: " + format_stats(error_stats(res.trajectory, truth)))
+        from .metrics import error_stats
+        print("errors: " + error_stats(res.trajectory, truth).summary())
     else:
         print("errors: no ground truth")
     print(f"trajectory written to {out}")

@@ -543,7 +543,7 @@ def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None 
     outside ``videos``."""
     from .config import config_hash, load_config
     from .localizers.registry import make_localizer
-    from .pipeline import calibration_pairs, make_geometry
+    from .protocol import calibration_pairs, make_geometry
 
     if localizer not in MAP_LOCALIZERS:
         raise CarttrackError(f"a store map holds a retrieval index of the CNN descriptors: --localizer "
@@ -659,7 +659,7 @@ class MapRunner:
         """Do the one-time work of a first run now (the CNN's ONNX session, the tracker's
         imports), so that a worker's per-video time is the video's."""
         self.localizer.store.extractor.session()
-        if tracker not in ("none", "tc"):
+        if tracker not in ("none", "tc"):  # tc: the temporal-constraint search, untracked
             from .trackers import make_tracker
             make_tracker(tracker, self.context(config_path))  # also fits the measurement model (memoised)
 
@@ -672,25 +672,23 @@ class MapRunner:
         return StoreContext(self.map.ref_pos_m, self.map.ref_heading_rad, self.pairs, config_path, self.seed)
 
     def run(self, video: Video, tracker: str = "smoother", config_path: Path | None = None) -> MapRunResult:
+        """``tracker``: a ``--tracker`` option (a tracker, or ``tc``: the temporal-constraint
+        search), as :func:`carttrack.run.run_video` takes it."""
+        from .methods import Method, search
         from .trackers import make_tracker
-        ref = self.map.reference
-        if tracker == "tc":
-            meas = self.localizer.localize_tc(video)
-            if self.geometry is not None:
-                meas = self._verify(meas, video)
-            return MapRunResult(video, meas, meas.best(), ref)
-        meas = self.localizer.localize(video)
+        method = Method.from_option(self.map.components["index"].meta["localizer"], tracker)
+        meas = search(self.localizer, video, method.search)
         if self.geometry is not None:
             meas = self._verify(meas, video)
-        ctx = self.context(config_path) if tracker != "none" else None
-        return MapRunResult(video, meas, make_tracker(tracker, ctx).track(meas), ref)
+        ctx = self.context(config_path) if method.tracks else None
+        return MapRunResult(video, meas, make_tracker(method.tracker, ctx).track(meas), self.map.reference)
 
 
 def plausibility(traj: Trajectory, ref_pos_m: np.ndarray, max_speed_mps: float = 2.0) -> dict:
     """Share of steps faster than ``max_speed_mps`` and share of frames off the store
     map (the map prior's walkable area from the reference poses, default MapConfig)."""
     from .trackers.map_prior import MapPrior
-    from .trackers.metrics import implausible_speed_fraction
+    from .metrics import implausible_speed_fraction
     prior = MapPrior.from_poses(ref_pos_m)
     off = prior.log_prob(traj.pos_m) < np.log(0.5) if len(traj) else np.zeros(0, bool)
     return {"fast_step_share": implausible_speed_fraction(traj, max_speed_mps),

@@ -177,7 +177,7 @@ def test_index_component_round_trip(spec):
 def test_map_run_equals_dataset_run(store, tmp_path, tracker):
     from carttrack.data import load_dataset
     from carttrack.frames import load_frames
-    from carttrack.pipeline import run_video
+    from carttrack.run import run_video
     from carttrack.storemap import MapRunner, StoreMap
     ds = load_dataset(store["ds"])
     a = run_video(ds, 3, "cnn", tracker, 10, store["cache"])
