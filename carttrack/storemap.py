@@ -23,7 +23,10 @@ arrays, no pickled objects) per *component*::
     index.npz              the global retrieval index (IndexSpec ``spec``, default sq6):
                            codes (M, ...), and as the spec needs sq_trained (faiss
                            ScalarQuantizer ranges), pq_centroids, pca_mean,
-                           pca_components; meta: localizer, spec, k, source, dim,
+                           pca_components, and exact (M, D) float32: the exact
+                           descriptors whose best ``rescore`` candidates of every
+                           search are re-scored (the compact index's default);
+                           meta: localizer, spec, k, source, dim, rescore,
                            extractor (name, params of the CNN descriptor)
     local_features.npz     SIFT of every reference image (the verification's):
                            names (M,), offsets (M+1,), keypoints_px (P, 2) float32,
@@ -363,11 +366,14 @@ def index_component(index, localizer, k: int) -> Component:
             else:
                 arrays["sq_trained"] = faiss_vector(index.pq.trained)
                 meta["sq"] = {"d": int(index.pq.d), "bits": int(spec.sq_bits)}
+        if index.rescore_n:  # the exact rows the localizer re-scores its best candidates with
+            arrays["exact"] = index.exact_rows.take(np.arange(len(index.exact_rows)))
+            meta["rescore"] = int(index.rescore_n)
     return Component(meta, arrays)
 
 
 def index_from_component(comp: Component, reference: list[Video], where=None):
-    from .localizers.retrieval import CompactIndex, IndexSpec, RetrievalIndex, _import_faiss
+    from .localizers.retrieval import CompactIndex, ExactRows, IndexSpec, RetrievalIndex, _import_faiss
     a, meta = comp.arrays, comp.meta
     try:
         spec = IndexSpec(meta["spec"])
@@ -393,8 +399,17 @@ def index_from_component(comp: Component, reference: list[Video], where=None):
             p = meta["pq"]
             pq = faiss.ProductQuantizer(int(p["d"]), int(p["M"]), int(p["nbits"]))
             faiss.copy_array_to_vector(np.ascontiguousarray(a["pq_centroids"], np.float32), pq.centroids)
-    return CompactIndex(a["codes"], pos, head, names, vid, spec=spec, mean=a.get("pca_mean"),
-                        components=a.get("pca_components"), pq=pq)
+    index = CompactIndex(a["codes"], pos, head, names, vid, spec=spec, mean=a.get("pca_mean"),
+                         components=a.get("pca_components"), pq=pq)
+    rescore = int(meta.get("rescore") or 0)
+    if rescore:
+        _need(where, "index", a, ("exact",))
+        exact = np.asarray(a["exact"], np.float32)
+        if exact.shape[0] != len(names):
+            raise DataError(where or "<store map>", f"damaged store map: the index's exact rows are {exact.shape[0]}, "
+                            f"the references {len(names)}")
+        index.with_exact(ExactRows([exact]), rescore)
+    return index
 
 
 _MEAS_FIELDS = ("t_s", "pos_m", "heading_rad", "score", "valid")
