@@ -49,6 +49,11 @@ class MotionConfig:
     gap_heading_sigma_rad_per_s: float = 0.1   # heading std per second of a gap beyond coherence_s
     max_gap_s: float = 600.0             # a gap counts as at most this long: beyond it the cart may be anywhere (the noise stops growing)
     smoother_speed_sigma_mps: float = 0.45     # smoother (no speed state): std of the forward step per second
+    odometry_outlier_prob: float = 0.1   # odometry: share of particles propagated blind each step (robust to a wrong step)
+    odometry_gate_sigmas: float = 4.0    # odometry: a step further than this many sigmas from the estimate is left out
+    odometry_gate_slack_deg: float = 3.0 # odometry: angle added (in quadrature) to its sigmas in that gate
+    odometry_gate_slack_m: float = 0.3   # odometry: distance added (in quadrature) to a metric step's sigma in that gate
+    odometry_robust_k: float = 2.0       # odometry: Cauchy kernel width of the smoothers' odometry factors, in sigmas
 
 
 @dataclass(frozen=True)
@@ -124,6 +129,8 @@ class SmootherSection:
                                          # the result with the lower negative log posterior
     sequence_break_prob: float = 0.05    # Viterbi: probability that consecutive chosen candidates are unrelated
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
+    speed_mean: bool = False             # between factors' mean: the local speed of the estimate ahead (no pull at the ends), not zero
+    speed_window_s: float = 1.5          # speed_mean: the local speed is the mean forward speed over +- this long
 
 
 @dataclass(frozen=True)
@@ -325,9 +332,15 @@ def _validate(cfg, path) -> None:
               "lateral_sigma_mps", "coherence_s", "gap_sigma_mps", "smoother_speed_sigma_mps", "max_gap_s"):
         if getattr(mo, k) <= 0:
             bad(f"motion.{k}", "must be positive")
-    for k in ("reverse_max_mps", "spin_rate_per_s", "spin_sigma_rad", "gap_heading_sigma_rad_per_s"):
+    for k in ("reverse_max_mps", "spin_rate_per_s", "spin_sigma_rad", "gap_heading_sigma_rad_per_s",
+              "odometry_gate_slack_deg", "odometry_gate_slack_m"):
         if getattr(mo, k) < 0:
             bad(f"motion.{k}", "must be non-negative")
+    for k in ("odometry_gate_sigmas", "odometry_robust_k"):
+        if getattr(mo, k) <= 0:
+            bad(f"motion.{k}", "must be positive")
+    if not 0.0 <= mo.odometry_outlier_prob <= 1.0:
+        bad("motion.odometry_outlier_prob", "must lie in [0, 1]")
     mp = getattr(cfg, "map", None)
     if mp is not None:
         if mp.cell_m <= 0:
@@ -356,6 +369,8 @@ def _validate(cfg, path) -> None:
             bad("smoother.robust_k", "must be positive")
         if not 1 <= sm.sequence_select_rounds <= sm.iterations:
             bad("smoother.sequence_select_rounds", "must lie in [1, smoother.iterations]")
+        if sm.speed_window_s <= 0:
+            bad("smoother.speed_window_s", "must be positive")
         if not 0.0 < sm.sequence_break_prob < 1.0:
             bad("smoother.sequence_break_prob", "must lie in (0, 1)")
     fl = getattr(cfg, "fixedlag", None)

@@ -18,8 +18,9 @@ from carttrack.trackers import StoreContext, make_tracker
 from carttrack.trackers import smoother as smoother_mod
 from carttrack.trackers.map_prior import MapPrior
 from carttrack.trackers.motion import reverse_penalty
-from carttrack.trackers.simulate import (calibration_pairs, make_store, simulate_measurements,
-                                         simulate_trajectory)
+from simulate import (calibration_pairs, make_store, simulate_measurements,
+                      simulate_trajectory)
+from carttrack.trackers.resampler import SystematicResampler
 from carttrack.trackers.smoother import elimination_ordering
 
 
@@ -117,6 +118,20 @@ def test_long_chain_is_smoothed_in_a_small_stack():
 
 # --- fast paths against the computations they replace ------------------------------------------
 
+def component_loglik(terms, i, xy, heading):
+    """log(pi_in w_k p(s | c_k)) of states (P,) for frame i: (P, K), untempered (the
+    straightforward formula FrameTerms.loglik replaces)."""
+    if not terms.isotropic:
+        return terms._cov_comp(i, xy, heading)
+    dx = xy[:, 0, None] - terms.pos_m[i, None, :, 0]
+    dy = xy[:, 1, None] - terms.pos_m[i, None, :, 1]
+    ch = np.cos(heading)[:, None] * terms.cos_h[i] + np.sin(heading)[:, None] * terms.sin_h[i]
+    e_pos = np.exp(terms.logc_pos[i] - 0.5 * terms.inv_sp2 * (dx * dx + dy * dy))
+    e_h = np.exp(terms.inv_sh2 * (ch - 1.0))  # von Mises kernel: exp(-0.5 kappa * 2 (1 - cos dh))
+    with np.errstate(divide="ignore"):
+        return np.log(e_pos * (terms.c_vm * e_h + terms.c_unif))
+
+
 def test_loglik_matches_the_mixture_formula(ctx, seq):
     """FrameTerms.loglik (one matrix product per frame) equals
     power * log(sum_k pi w_k N(s; c_k) [heading mixture] + floor), including padded
@@ -129,7 +144,7 @@ def test_loglik_matches_the_mixture_formula(ctx, seq):
     for i in (0, 7, 100, len(meas) - 1):
         xy = terms.pos_m[i, 0] + rng.normal(size=(500, 2)) * np.r_[np.full(400, 1.0), np.full(100, 80.0)][:, None]
         h = rng.uniform(-np.pi, np.pi, 500)
-        comp = terms.component_loglik(i, xy, h)  # log(pi_in w_k p(s | c_k)), untempered
+        comp = component_loglik(terms, i, xy, h)  # log(pi_in w_k p(s | c_k)), untempered
         with np.errstate(divide="ignore"):
             want = terms.power[i] * np.log(np.exp(comp).sum(1) + np.exp(terms.logfloor[i]))
         np.testing.assert_allclose(terms.loglik(i, xy, h), want, rtol=1e-10, atol=1e-10)
@@ -189,7 +204,7 @@ def test_reseed_weighting_is_the_documented_one(ctx, seq):
     logw = np.full(P, -math.log(P))
     ll = pf._log_weight(terms, i, X[:, :2], X[:, 2])
     assert ll[P // 2:].max() < ll[:P // 2].min() - 8.0
-    X2, w2 = pf._reseed(terms, i, X.copy(), logw, ll.copy(), 40, rng, math.radians(10))
+    X2, w2 = pf._reseed(terms, i, X.copy(), logw, ll.copy(), 40, rng, SystematicResampler(np.random.default_rng(3)))
     from_old = (X2[:, None, :] == X[None]).all(-1)
     assert from_old.sum() == P - 40 and not from_old[:, P // 2:].any()
     lik = pf._log_weight(terms, i, X2[:, :2], X2[:, 2])
@@ -204,7 +219,7 @@ def test_initial_heading_spread_is_its_own_setting(ctx, seq, tmp_path):
     ctx2 = StoreContext(ctx.ref_pos_m, ctx.ref_heading_rad, ctx.calibration, cfg, 0)
     pf = make_tracker("pf", ctx2)
     terms = pf.model.prepare(meas)
-    X = pf._init(terms, np.random.default_rng(0), meas)
+    X = pf.initiator.initial(terms, meas, np.random.default_rng(0))
     v = terms.valid[0]
     off = np.abs((X[:, 2, None] - terms.heading_rad[0, v][None] + np.pi) % (2 * np.pi) - np.pi).min(1)
     assert np.degrees(off).max() < 6.0  # 1 degree spread, not the re-seed's 60

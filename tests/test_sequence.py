@@ -13,8 +13,8 @@ from carttrack.trackers import StoreContext, make_tracker
 from carttrack.trackers.measurement_models import MeasurementModel
 from carttrack.trackers.motion import between_sigmas, reverse_penalty
 from carttrack.trackers.sequence import candidate_sequence, sequence_poses
-from carttrack.trackers.simulate import (calibration_pairs, make_store, simulate_measurements,
-                                         simulate_trajectory)
+from simulate import (calibration_pairs, make_store, simulate_measurements,
+                      simulate_trajectory)
 
 
 def straight_track(n=60, speed=0.6, fps=3.0):
@@ -117,7 +117,7 @@ def test_path_loglik_matches_per_frame_loglik():
 def test_min_inlier_prob_bounds_the_logistic():
     t, pos, head = straight_track(10)
     meas = meas_from(t, pos[:, None, :], head[:, None], np.full((10, 1), 0.5))  # far below the score centre
-    _, lout = model(inlier_logit=0.0, inlier_logit_slope=100.0).log_weights(meas)
+    _, lout = model(inlier_logit=0.0, inlier_logit_slope=100.0, min_inlier_prob=0.0).log_weights(meas)
     assert np.exp(lout).min() > 0.999  # unbounded: the frame is dismissed as an outlier
     logw, lout = MeasurementModel(inlier_logit=0.0, inlier_logit_slope=100.0, min_inlier_prob=0.1).log_weights(meas)
     np.testing.assert_allclose(np.exp(logw[:, 0]), 0.1, rtol=1e-9)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -13,8 +12,8 @@ from carttrack.measurement import Measurements, Trajectory
 from carttrack.trackers import TRACKER_NAMES, StoreContext, make_tracker
 from carttrack.trackers.map_prior import MapPrior
 from carttrack.trackers.metrics import implausible_speed_fraction, with_plausibility
-from carttrack.trackers.simulate import (calibration_pairs, make_store, simulate_measurements,
-                                         simulate_trajectory)
+from simulate import (calibration_pairs, make_store, simulate_measurements,
+                      simulate_trajectory)
 
 TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
 
@@ -334,15 +333,88 @@ def test_trackers_are_plausible_where_top1_is_not(store, ctx):
     assert implausible_speed_fraction(make_tracker("smoother", ctx).track(meas)) < 0.02
 
 
-# --- speed ------------------------------------------------------------------------------------
+# --- causality ---------------------------------------------------------------------------------
 
-def test_pf_frames_per_second(store, ctx):
-    """Loose regression guard; the real figure (>= 1,000 frames/s) is measured by the benchmark."""
-    rng = np.random.default_rng(14)
-    tr = simulate_trajectory(store, 600, rng)
-    meas = simulate_measurements(tr, store, rng, k=10)
+def _prefix(meas: Measurements, m: int) -> Measurements:
+    """The first m frames of a sequence."""
+    return Measurements(meas.names[:m], meas.t_s[:m].copy(), meas.pos_m[:m].copy(), meas.heading_rad[:m].copy(),
+                        meas.score[:m].copy(), meas.valid[:m].copy(), None if meas.cov is None else meas.cov[:m].copy(),
+                        None if meas.ref_index is None else meas.ref_index[:m].copy(), meas.source)
+
+
+def _altered_future(meas: Measurements, m: int, rng) -> Measurements:
+    """The same sequence with every frame from m on replaced by candidates 30 m away."""
+    pos = meas.pos_m.copy()
+    pos[m:] += np.array([30.0, -20.0]) + rng.normal(size=pos[m:].shape)
+    head = meas.heading_rad.copy()
+    head[m:] = rng.uniform(-np.pi, np.pi, head[m:].shape)
+    return Measurements(meas.names, meas.t_s.copy(), pos, head, meas.score.copy(), meas.valid.copy(),
+                        None, None, meas.source)
+
+
+def test_pf_output_at_t_depends_on_no_later_frame(store, ctx):
+    """The particle filter is causal: its estimate of frame t is the same whether the
+    frames after t are there, absent, or entirely different."""
+    rng = np.random.default_rng(21)
+    tr = simulate_trajectory(store, 160, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.1)
+    m = 90
     pf = make_tracker("pf", ctx)
-    t0 = time.perf_counter()
-    pf.track(meas)
-    fps = len(meas) / (time.perf_counter() - t0)
-    assert fps > 250, fps
+    full, cut, alt = pf.track(meas), pf.track(_prefix(meas, m)), pf.track(_altered_future(meas, m, rng))
+    np.testing.assert_array_equal(full.pos_m[:m], cut.pos_m)
+    np.testing.assert_array_equal(full.heading_rad[:m], cut.heading_rad)
+    np.testing.assert_array_equal(full.pos_m[:m], alt.pos_m[:m])
+    assert np.abs(full.pos_m[m:] - alt.pos_m[m:]).max() > 5.0  # the altered frames do reach the filter
+
+
+def test_fixedlag_output_at_t_depends_on_no_frame_beyond_t_plus_lag(store, ctx):
+    """The fixed-lag smoother's output for frame t uses frames up to t + lag_s only:
+    replacing every frame after T changes nothing at frames with t <= T - lag_s, and
+    does change frames within the lag."""
+    rng = np.random.default_rng(22)
+    tr = simulate_trajectory(store, 160, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.1)
+    m = 100
+    fl = make_tracker("fixedlag", ctx)
+    lag = fl.cfg.fixedlag.lag_s
+    full, alt = fl.track(meas), fl.track(_altered_future(meas, m, rng))
+    safe = meas.t_s < meas.t_s[m] - lag  # frames whose window ends before frame m
+    assert safe.sum() > 50
+    np.testing.assert_allclose(full.pos_m[safe], alt.pos_m[safe], atol=1e-9)
+    np.testing.assert_allclose(np.cos(full.heading_rad[safe] - alt.heading_rad[safe]), 1.0, atol=1e-12)
+    near = (meas.t_s >= meas.t_s[m] - lag) & (np.arange(len(meas)) < m)
+    assert np.abs(full.pos_m[near] - alt.pos_m[near]).max() > 1e-6  # within the lag the future does count
+
+
+# --- injected parts -------------------------------------------------------------------------------
+
+def test_systematic_resampler_is_filterpys_with_an_explicit_generator():
+    """The resampler gives filterpy's systematic_resample indexes for the same offset,
+    draws the offset from its own generator and leaves numpy's global RNG alone; the
+    legacy stream equals np.random.seed + np.random.random (the earlier global-RNG draws)."""
+    from filterpy.monte_carlo import systematic_resample
+
+    from carttrack.trackers.resampler import SystematicResampler, legacy_stream
+    rng = np.random.default_rng(0)
+    for n in (1, 7, 300):
+        w = rng.random(n) ** 4
+        w /= w.sum()
+        np.random.seed(42)
+        want = systematic_resample(w)
+        state = np.random.get_state()
+        got = SystematicResampler(legacy_stream(42))(w)
+        np.testing.assert_array_equal(got, want)
+        assert all(np.array_equal(a, b) for a, b in zip(np.random.get_state(), state) if isinstance(a, np.ndarray))
+    np.random.seed(7)
+    want = [np.random.random() for _ in range(3)]
+    g = legacy_stream(7)
+    assert [g.random() for _ in range(3)] == want
+
+
+def test_trackers_are_compositions_of_one_motion_model(ctx):
+    from carttrack.trackers.motion import CartMotionModel
+    for name in ("pf", "smoother", "fixedlag", "ukf"):
+        t = make_tracker(name, ctx)
+        assert isinstance(t.motion, CartMotionModel) and t.motion.cfg == t.cfg.motion
+    sm = make_tracker("smoother", ctx)
+    assert sm.start.pf.motion.cfg == sm.cfg.motion and sm.pf is sm.start.pf

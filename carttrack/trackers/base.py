@@ -61,6 +61,14 @@ def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
     ``configs/NAME.toml`` mirror; fixedlag reads smoother's). The measurement model is
     calibrated on ``context.calibration``; the map prior comes from ``context.ref_pos_m``.
     A missing context means no map, no calibration (config defaults) and seed 0.
+
+    Each tracker is a composition of injected parts, assembled here: the motion model
+    (:class:`~carttrack.trackers.motion.CartMotionModel`, odometry as its input), the
+    measurement model, the map prior, and for the particle filter its initiator
+    (:class:`~carttrack.trackers.initiator.CandidateInitiator`; its resampler is
+    :class:`~carttrack.trackers.resampler.SystematicResampler`, seeded per run), for the
+    smoothers their start (:class:`~carttrack.trackers.smoother.PFSequenceStart`: the
+    particle filter above and the Viterbi candidate sequence).
     """
     if name == "none":
         return TopOneTracker()
@@ -71,19 +79,27 @@ def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
         raise ValueError(f"unknown tracker {name!r}; choose from {', '.join(TRACKER_NAMES)}")
     from ..config import MapConfig, load_config
     from .common import build_map, build_model
+    from .motion import CartMotionModel
 
     cfg = load_config(name, context.config_path if context is not None else None)
     seed = context.seed if context is not None else 0
     if name == "ukf":
         from .ukf import UKFTracker
         store_map = build_map(context, MapConfig())  # only for the outlier floor's walkable area
-        return UKFTracker(cfg, build_model(context, cfg.measurement, store_map), seed=seed)
+        return UKFTracker(cfg, build_model(context, cfg.measurement, store_map), seed=seed,
+                          motion=CartMotionModel(cfg.motion))
     map_prior = build_map(context, cfg.map)
     model = build_model(context, cfg.measurement, map_prior)
+    from .initiator import CandidateInitiator
+    from .pf import ParticleFilter
+    pf = ParticleFilter(cfg, model, map_prior, seed=seed, motion=CartMotionModel(cfg.motion),
+                        initiator=CandidateInitiator(cfg.pf, cfg.motion, map_prior))
     if name == "pf":
-        from .pf import ParticleFilter
-        return ParticleFilter(cfg, model, map_prior, seed=seed)
-    from .smoother import FixedLagSmootherTracker, SmootherTracker
-    if name == "smoother":
-        return SmootherTracker(cfg, model, map_prior, seed=seed)
-    return FixedLagSmootherTracker(cfg, model, map_prior, seed=seed)
+        return pf
+    import math
+
+    from .smoother import FixedLagSmootherTracker, PFSequenceStart, SmootherTracker
+    cls = SmootherTracker if name == "smoother" else FixedLagSmootherTracker
+    return cls(cfg, model, map_prior, seed=seed,
+               motion=CartMotionModel(cfg.motion, math.radians(cfg.smoother.min_heading_sigma_deg)),
+               start=PFSequenceStart(pf, cfg, model.log_floor_density))

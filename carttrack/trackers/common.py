@@ -1,8 +1,7 @@
 """Pieces shared by the trackers: building the store's map and measurement model,
-weighted pose statistics, seeding, and candidate bounds."""
+time steps, covariance repair and candidate bounds."""
 from __future__ import annotations
 
-import contextlib
 import logging
 
 import numpy as np
@@ -34,19 +33,6 @@ def build_model(context, cfg: MeasurementConfig, map_prior: MapPrior) -> Measure
 def measurement_bounds(meas: Measurements, margin_m: float = 5.0) -> np.ndarray:
     p = meas.pos_m[meas.valid]
     return np.stack([p.min(0) - margin_m, p.max(0) + margin_m])
-
-
-@contextlib.contextmanager
-def numpy_global_seed(seed: int):
-    """Seed numpy's legacy global RNG (filterpy's resampling draws from it) and
-    restore its state afterwards, so a tracker is deterministic for its seed and
-    leaves the caller's global RNG untouched."""
-    state = np.random.get_state()
-    np.random.seed(seed % (2 ** 32))
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
 
 
 def frame_dt(t_s: np.ndarray) -> np.ndarray:

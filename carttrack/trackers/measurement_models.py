@@ -56,7 +56,7 @@ are correlated, so they are not independent evidence).
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
@@ -157,50 +157,55 @@ def novelty(meas: Measurements, window: int = 3) -> np.ndarray:
     return out
 
 
+_CFG = MeasurementConfig()  # the defaults live in the config; the model's mirror them
+
+
 @dataclass(frozen=True)
 class MeasurementModel:
-    """Parameters of the mixture likelihood (see the module doc)."""
+    """Parameters of the mixture likelihood (see the module doc). The defaults are
+    :class:`~carttrack.config.MeasurementConfig`'s (one place); the fields the config
+    lacks are set by the calibration (the per-class scales of verified candidates) or
+    derived (``log_floor_density`` from the walkable area)."""
 
-    sigma_pos_m: float = 0.6
-    sigma_heading_rad: float = float(np.radians(12.0))
-    temperature: float = 0.02
-    rank_decay: float = 0.1
-    inlier_logit: float = 1.5
-    inlier_logit_slope: float = 0.0
-    inlier_margin_slope: float = 0.0
-    inlier_window_slope: float = 0.0
-    inlier_window_margin_slope: float = 0.0
-    inlier_evidence_slope: float = 0.0
-    inlier_gain: float = 0.0
-    refined_logit: float = 0.0
-    score_window: int = 7
-    heading_outlier_prob: float = 0.1
-    cov_scale: float = 1.0
+    sigma_pos_m: float = _CFG.sigma_pos_m
+    sigma_heading_rad: float = float(np.radians(_CFG.sigma_heading_deg))
+    temperature: float = _CFG.temperature
+    rank_decay: float = _CFG.rank_decay
+    inlier_logit: float = _CFG.inlier_logit
+    inlier_logit_slope: float = _CFG.inlier_logit_slope
+    inlier_margin_slope: float = _CFG.inlier_margin_slope
+    inlier_window_slope: float = _CFG.inlier_window_slope
+    inlier_window_margin_slope: float = _CFG.inlier_window_margin_slope
+    inlier_evidence_slope: float = _CFG.inlier_evidence_slope
+    inlier_gain: float = _CFG.inlier_gain
+    refined_logit: float = _CFG.refined_logit
+    score_window: int = _CFG.score_window
+    heading_outlier_prob: float = _CFG.heading_outlier_prob
+    cov_scale: float = _CFG.cov_scale
     log_floor_density: float = float(-np.log(600.0 * 2 * np.pi))
-    power: float = 1.0
-    novelty_min: float = 1.0
-    novelty_window: int = 3
-    top_k: int = 10
-    min_sigma_pos_m: float = 0.15
-    min_sigma_heading_rad: float = float(np.radians(2.0))
-    min_inlier_prob: float = 0.0
+    power: float = _CFG.likelihood_power
+    novelty_min: float = _CFG.novelty_min
+    novelty_window: int = _CFG.novelty_window
+    top_k: int = _CFG.top_k
+    min_sigma_pos_m: float = _CFG.min_sigma_pos_m
+    min_sigma_heading_rad: float = float(np.radians(_CFG.min_sigma_heading_deg))
+    min_inlier_prob: float = _CFG.min_inlier_prob
     sigma_pos_refined_m: float = 0.2
     sigma_heading_refined_rad: float = float(np.radians(2.0))
-    sigma_pos_unverified_m: float = 0.6
-    sigma_heading_unverified_rad: float = float(np.radians(12.0))
+    sigma_pos_unverified_m: float = _CFG.sigma_pos_m
+    sigma_heading_unverified_rad: float = float(np.radians(_CFG.sigma_heading_deg))
     evidence_scales: bool = False  # per-class scales of verified measurements (set by the calibration)
     calibrated: bool = False
     info: dict = field(default_factory=dict, compare=False)
 
     @classmethod
     def from_config(cls, cfg: MeasurementConfig, area_m2: float) -> "MeasurementModel":
-        return cls(cfg.sigma_pos_m, float(np.radians(cfg.sigma_heading_deg)), cfg.temperature, cfg.rank_decay,
-                   cfg.inlier_logit, cfg.inlier_logit_slope, cfg.inlier_margin_slope, cfg.inlier_window_slope,
-                   cfg.inlier_window_margin_slope, cfg.inlier_evidence_slope, cfg.inlier_gain, cfg.refined_logit,
-                   cfg.score_window, cfg.heading_outlier_prob, cfg.cov_scale,
-                   float(-np.log(max(area_m2, 1.0) * 2 * np.pi)), cfg.likelihood_power, cfg.novelty_min,
-                   cfg.novelty_window, cfg.top_k, cfg.min_sigma_pos_m, float(np.radians(cfg.min_sigma_heading_deg)),
-                   cfg.min_inlier_prob)
+        """The model of a config, by name: every field the two share, the angles in
+        radians, ``power = likelihood_power`` and the floor density of ``area_m2``."""
+        shared = {f.name: getattr(cfg, f.name) for f in fields(cls) if f.name != "calibrated" and hasattr(cfg, f.name)}
+        return cls(**shared, sigma_heading_rad=float(np.radians(cfg.sigma_heading_deg)),
+                   min_sigma_heading_rad=float(np.radians(cfg.min_sigma_heading_deg)), power=cfg.likelihood_power,
+                   log_floor_density=float(-np.log(max(area_m2, 1.0) * 2 * np.pi)))
 
     def params(self) -> dict:
         d = asdict(self)
@@ -311,16 +316,6 @@ class FrameTerms:
     def isotropic(self) -> bool:
         return self.inv_cov is None
 
-    def _parts(self, i: int, xy: np.ndarray, heading: np.ndarray):
-        """Per state and candidate: position density term (with weight) and heading
-        von Mises kernel, in linear space (retrieval)."""
-        dx = xy[:, 0, None] - self.pos_m[i, None, :, 0]
-        dy = xy[:, 1, None] - self.pos_m[i, None, :, 1]
-        ch = np.cos(heading)[:, None] * self.cos_h[i] + np.sin(heading)[:, None] * self.sin_h[i]
-        e_pos = np.exp(self.logc_pos[i] - 0.5 * self.inv_sp2 * (dx * dx + dy * dy))
-        e_h = np.exp(self.inv_sh2 * (ch - 1.0))  # exp(-0.5 kappa * 2 (1 - cos dh))
-        return e_pos, e_h
-
     def _cov_comp(self, i: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
         dx = xy[:, 0, None] - self.pos_m[i, None, :, 0]
         dy = xy[:, 1, None] - self.pos_m[i, None, :, 1]
@@ -328,14 +323,6 @@ class FrameTerms:
         r = np.stack([dx, dy, dh], axis=-1)  # (P, K, 3)
         q = np.einsum("pki,kij,pkj->pk", r, self.inv_cov[i], r)
         return self.logw[i] + self.log_norm[i] - 0.5 * q
-
-    def component_loglik(self, i: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """log(pi_in w_k p(s | c_k)) of states (P,) for frame i: (P, K), untempered."""
-        if not self.isotropic:
-            return self._cov_comp(i, xy, heading)
-        e_pos, e_h = self._parts(i, xy, heading)
-        with np.errstate(divide="ignore"):
-            return np.log(e_pos * (self.c_vm * e_h + self.c_unif))
 
     def loglik(self, i: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
         """Tempered log p(z_i | s) of states (P,).

@@ -29,15 +29,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.monte_carlo import systematic_resample
 
 from ..angles import circular_mean_rad, wrap_rad
 from ..config import PFConfig, config_hash
 from ..measurement import Measurements, Trajectory
-from .common import frame_dt, measurement_bounds, numpy_global_seed
+from .common import frame_dt
+from .initiator import CandidateInitiator, Initiator
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
-from .motion import pf_predict
+from .motion import CartMotionModel, odometry_steps
+from .resampler import SystematicResampler, legacy_stream
 
 
 @dataclass
@@ -91,49 +92,27 @@ class _PoseStats:
         self.used = 0
 
 
-def _resample(w: np.ndarray) -> np.ndarray:
-    w = w / w.sum()
-    w[-1] += 1e-12  # filterpy walks the cumulative sum: keep its last entry >= every position
-    return systematic_resample(w)
-
-
 class ParticleFilter:
+    """A composition: the motion model (propagation, with the step's odometry), the
+    measurement model, the map prior, the initiator (initial particles, re-seeding) and
+    the resampler (a fresh :class:`~carttrack.trackers.resampler.SystematicResampler`
+    per run, seeded from the filter's generator)."""
+
     name = "pf"
 
-    def __init__(self, cfg: PFConfig, model: MeasurementModel, map_prior: MapPrior, seed: int = 0):
+    def __init__(self, cfg: PFConfig, model: MeasurementModel, map_prior: MapPrior, seed: int = 0,
+                 motion: CartMotionModel | None = None, initiator: Initiator | None = None):
         self.cfg = cfg
         self.model = model
         self.map = map_prior
         self.seed = int(seed)
         self.config_hash = config_hash(cfg)
+        self.motion = motion if motion is not None else CartMotionModel(cfg.motion)
+        self.initiator = initiator if initiator is not None else CandidateInitiator(cfg.pf, cfg.motion, map_prior)
 
     @property
     def source_tag(self) -> str:
         return f"pf-{self.config_hash}"
-
-    # --- particles from candidates ---------------------------------------------------------
-    def _from_candidates(self, terms: FrameTerms, i: int, n: int, rng, sigma_m: float, sigma_h: float) -> np.ndarray:
-        w = terms.weights(i)
-        k = rng.choice(len(w), size=n, p=w)
-        out = np.empty((n, 4))
-        out[:, :2] = terms.pos_m[i, k] + rng.standard_normal((n, 2)) * sigma_m
-        out[:, 2] = terms.heading_rad[i, k] + rng.standard_normal(n) * sigma_h
-        out[:, 3] = rng.uniform(0.0, 0.7 * self.cfg.motion.speed_max_mps, n)
-        return out
-
-    def _init(self, terms: FrameTerms, rng, meas: Measurements) -> np.ndarray:
-        pc = self.cfg.pf
-        n = pc.particles
-        n_map = int(round(pc.init_map_frac * n))
-        x = self._from_candidates(terms, 0, n - n_map, rng, pc.init_sigma_m, math.radians(pc.init_sigma_heading_deg))
-        if n_map:
-            mp = self.map if not self.map.is_flat else MapPrior.flat(measurement_bounds(meas))
-            m = np.empty((n_map, 4))
-            m[:, :2] = mp.sample(n_map, rng)
-            m[:, 2] = rng.uniform(-np.pi, np.pi, n_map)
-            m[:, 3] = rng.uniform(0.0, 0.7 * self.cfg.motion.speed_max_mps, n_map)
-            x = np.concatenate([x, m])
-        return x
 
     def _log_weight(self, terms: FrameTerms, i: int, xy: np.ndarray, h: np.ndarray) -> np.ndarray:
         ll = terms.loglik(i, xy, h)
@@ -171,7 +150,6 @@ class ParticleFilter:
         if n == 0:
             return PFResult(pos, head, cov, speed, ess_out, ratio_out, reseeded)
         dts = frame_dt(meas.t_s)
-        sig_h = math.radians(pc.reseed_sigma_heading_deg)
         n_reseed = int(round(pc.reseed_fraction * P))
         lost_s = 0.0
         gap = False
@@ -180,56 +158,57 @@ class ParticleFilter:
         lbest_all = self._best_candidate_loglik(terms)
         log_p = -math.log(P)
         stats = _PoseStats(pos, head, cov, speed, P)
-        with numpy_global_seed(int(rng.integers(0, 2 ** 32))):
-            X = self._init(terms, rng, meas)
-            logw = np.full(P, log_p)
-            for i in range(n):
-                dt = dts[i]
-                if i > 0:
-                    pf_predict(X, dt, mc, rng)
-                ll = self._log_weight(terms, i, X[:, :2], X[:, 2])
-                lw = logw + ll
-                mx = lw.max()
-                lw -= mx
-                np.maximum(lw, -700.0, out=lw)  # exp(-700) ~ 1e-304 is nothing next to the max (1): no underflow path
-                w = np.exp(lw)
-                tot = w.sum()
-                lz = mx + math.log(tot)
-                w /= tot
-                ratio = lz - lbest_all[i]
-                ratio_out[i] = ratio
-                ess = 1.0 / (w @ w)
-                ess_out[i] = ess
-                after_gap = dt > mc.coherence_s
-                if after_gap:
-                    gap = True  # stays pending until a confident frame re-seeds or the track explains a frame
-                confident = confident_all[i]
-                explained = ratio >= pc.reseed_log_ratio
-                if not explained and confident:
-                    lost_s += dt
-                elif explained:
-                    lost_s = 0.0
-                    if confident:
-                        gap = False
-                # after a gap the cart may be anywhere: take a confident frame's candidates as proposals
-                lost = (after_gap and not explained) or (
-                    confident and (gap or (not explained and lost_s >= pc.reseed_patience_s)))
-                if lost and n_reseed > 0:
-                    X, w = self._reseed(terms, i, X, logw, ll, n_reseed, rng, sig_h)
-                    reseeded[i] = True
-                    lost_s = 0.0
+        resample = SystematicResampler(legacy_stream(int(rng.integers(0, 2 ** 32))))
+        steps = odometry_steps(meas.odometry, n)
+        X = self.initiator.initial(terms, rng=rng, meas=meas)
+        logw = np.full(P, log_p)
+        for i in range(n):
+            dt = dts[i]
+            if i > 0:
+                self.motion.propagate(X, dt, rng, steps[i])
+            ll = self._log_weight(terms, i, X[:, :2], X[:, 2])
+            lw = logw + ll
+            mx = lw.max()
+            lw -= mx
+            np.maximum(lw, -700.0, out=lw)  # exp(-700) ~ 1e-304 is nothing next to the max (1): no underflow path
+            w = np.exp(lw)
+            tot = w.sum()
+            lz = mx + math.log(tot)
+            w /= tot
+            ratio = lz - lbest_all[i]
+            ratio_out[i] = ratio
+            ess = 1.0 / (w @ w)
+            ess_out[i] = ess
+            after_gap = dt > mc.coherence_s
+            if after_gap:
+                gap = True  # stays pending until a confident frame re-seeds or the track explains a frame
+            confident = confident_all[i]
+            explained = ratio >= pc.reseed_log_ratio
+            if not explained and confident:
+                lost_s += dt
+            elif explained:
+                lost_s = 0.0
+                if confident:
                     gap = False
-                stats.add(i, X, w)
-                if reseeded[i] or ess < pc.resample_ess_frac * P:
-                    X = X[_resample(w)]
-                    logw = np.full(P, log_p)
-                else:
-                    logw = np.log(np.maximum(w, 1e-300))
+            # after a gap the cart may be anywhere: take a confident frame's candidates as proposals
+            lost = (after_gap and not explained) or (
+                confident and (gap or (not explained and lost_s >= pc.reseed_patience_s)))
+            if lost and n_reseed > 0:
+                X, w = self._reseed(terms, i, X, logw, ll, n_reseed, rng, resample)
+                reseeded[i] = True
+                lost_s = 0.0
+                gap = False
+            stats.add(i, X, w)
+            if reseeded[i] or ess < pc.resample_ess_frac * P:
+                X = X[resample(w)]
+                logw = np.full(P, log_p)
+            else:
+                logw = np.log(np.maximum(w, 1e-300))
         stats.flush()
         return PFResult(pos, head, cov, speed, ess_out, ratio_out, reseeded)
 
     def _reseed(self, terms: FrameTerms, i: int, X: np.ndarray, logw: np.ndarray, ll: np.ndarray, n_new: int,
-                rng, sig_h: float) -> tuple[np.ndarray, np.ndarray]:
+                rng, resample) -> tuple[np.ndarray, np.ndarray]:
         """Sensor resetting on frame i: resample the particles by their posterior weights
         (``logw + ll``: the frame's likelihood ``ll`` already applied), re-draw ``n_new``
         of them from the frame's candidates, and weight the whole new set by the frame's
@@ -244,9 +223,9 @@ class ParticleFilter:
         0.70 m with survivors drawn by their prior weights), so it stays, stated here."""
         P = len(X)
         lw = logw + ll
-        X = X[_resample(np.exp(lw - lw.max()))]
+        X = X[resample(np.exp(lw - lw.max()))]
         repl = rng.choice(P, n_new, replace=False)
-        X[repl] = self._from_candidates(terms, i, n_new, rng, self.cfg.pf.reseed_sigma_m, sig_h)
+        X[repl] = self.initiator.reseed(terms, i, n_new, rng)
         lw = self._log_weight(terms, i, X[:, :2], X[:, 2])
         w = np.exp(lw - lw.max())
         return X, w / w.sum()
@@ -259,19 +238,3 @@ class ParticleFilter:
                                  "measurement_model": self.model.params(), "calibration": self.model.info,
                                  "speed_mps": r.speed_mps, "ess": r.ess, "reseeded": r.reseeded,
                                  "log_ratio": r.log_ratio})
-
-
-def time_reversed(meas: Measurements) -> Measurements:
-    """The sequence backwards in time, with every heading turned by pi: a cart pushed
-    forward, played backwards, moves forward along the turned heading, so the same
-    forward motion model applies. Undo on the output with :func:`undo_time_reversal`."""
-    t = np.asarray(meas.t_s, float)
-    return Measurements(tuple(reversed(meas.names)), (t[-1] - t)[::-1].copy() if len(t) else t.copy(),
-                        meas.pos_m[::-1].copy(), wrap_rad(meas.heading_rad[::-1] + np.pi), meas.score[::-1].copy(),
-                        meas.valid[::-1].copy(), None if meas.cov is None else meas.cov[::-1].copy(),
-                        None if meas.ref_index is None else meas.ref_index[::-1].copy(), meas.source)
-
-
-def undo_time_reversal(r: PFResult) -> PFResult:
-    return PFResult(r.pos_m[::-1].copy(), wrap_rad(r.heading_rad[::-1] + np.pi), r.cov[::-1].copy(),
-                    -r.speed_mps[::-1], r.ess[::-1].copy(), r.log_ratio[::-1].copy(), r.reseeded[::-1].copy())

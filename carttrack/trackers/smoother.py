@@ -63,8 +63,8 @@ from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
-from .motion import between_sigmas, reverse_penalty
-from .pf import ParticleFilter
+from .motion import CartMotionModel, OdometryStep, odometry_steps
+from .pf import ParticleFilter, PFResult
 from .sequence import candidate_sequence, sequence_poses
 
 WEAK_PRIOR_SIGMA = np.array([30.0, 30.0, math.pi])  # keeps frames without any unary factor well-posed
@@ -122,28 +122,63 @@ def _robust(cfg, base):
 
 
 class _Factors:
-    """Builds the graph's factors for one sequence."""
+    """Builds the graph's factors for one sequence: the motion model's between factors,
+    the odometry factors (where the sequence has odometry) and the unaries."""
 
-    def __init__(self, cfg: SmootherConfig, terms: FrameTerms, t_s: np.ndarray):
+    def __init__(self, cfg: SmootherConfig, terms: FrameTerms, t_s: np.ndarray, motion: CartMotionModel | None = None,
+                 steps: list[OdometryStep | None] | None = None):
         self.cfg = cfg
         self.terms = terms
+        self.t_s = np.asarray(t_s, float)
         self.dts = frame_dt(t_s)
         mh = math.radians(cfg.smoother.min_heading_sigma_deg)
+        self.motion = motion if motion is not None else CartMotionModel(cfg.motion, mh)
+        self.steps = steps if steps is not None else [None] * len(self.dts)
         self._iso_sig = None
         if terms.inv_cov is None:
             self._iso_sig = np.sqrt([1 / terms.inv_sp2, 1 / terms.inv_sp2, 1 / terms.inv_sh2])
         self._between_cache: dict[float, object] = {}
         self._mh = mh
         self._weak = gtsam.noiseModel.Diagonal.Sigmas(WEAK_PRIOR_SIGMA)
+        self._odom_kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(cfg.motion.odometry_robust_k))
 
-    def between(self, i: int):
-        """Factor between frame i-1 and i."""
+    @property
+    def has_odometry(self) -> bool:
+        return any(s is not None for s in self.steps)
+
+    def between(self, i: int, speed_mps: float = 0.0):
+        """The motion model's factor between frame i-1 and i (mean: ``speed_mps`` ahead)."""
         dt = round(float(self.dts[i]), 3)
         nm = self._between_cache.get(dt)
         if nm is None:
-            nm = gtsam.noiseModel.Diagonal.Sigmas(between_sigmas(dt, self.cfg.motion, self._mh))
+            nm = gtsam.noiseModel.Diagonal.Sigmas(self.motion.between_sigmas(dt))
             self._between_cache[dt] = nm
-        return gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(0.0, 0.0, 0.0), nm)
+        if speed_mps == 0.0:
+            return gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(0.0, 0.0, 0.0), nm)
+        m = self.motion.between_mean(float(self.dts[i]), speed_mps)
+        return gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(float(m[0]), float(m[1]), float(m[2])), nm)
+
+    def odometry(self, i: int, speed_mps: float = 0.0):
+        """The odometry factor between frame i-1 and i under a Cauchy kernel
+        (``motion.odometry_robust_k``), or None where step i has no odometry."""
+        got = self.motion.odometry_between(float(self.dts[i]), self.steps[i], speed_mps)
+        if got is None:
+            return None
+        mean, cov = got
+        nm = gtsam.noiseModel.Robust.Create(self._odom_kernel, gtsam.noiseModel.Gaussian.Covariance(cov))
+        return gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(float(mean[0]), float(mean[1]), float(mean[2])), nm)
+
+    def speeds(self, est: np.ndarray | None) -> np.ndarray:
+        """Per step the forward speed of the between factors' mean (N,): 0 (the zero-mean
+        factor) unless ``smoother.speed_mean``, then the local speed of ``est``
+        (:meth:`CartMotionModel.local_speeds`)."""
+        if est is None or not self.cfg.smoother.speed_mean:
+            return np.zeros(len(self.dts))
+        return self.motion.local_speeds(est, self.t_s, self.cfg.smoother.speed_window_s)
+
+    def consistent(self, i: int, est: np.ndarray) -> bool:
+        """Whether odometry step i agrees with the estimate ``est`` (N, 3) (the gate)."""
+        return self.motion.odometry_consistent(self.steps[i], relative_pose(est[i - 1], est[i]))
 
     def unary(self, i: int, k: int):
         t = self.terms
@@ -198,18 +233,37 @@ class _Factors:
                                                                      float(wrap_rad(mean[2]))), nm)
         return out
 
-    def motion_graph(self) -> gtsam.NonlinearFactorGraph:
-        """The between factors of the whole sequence (built once)."""
-        g = getattr(self, "_motion", None)
-        if g is None:
-            g = gtsam.NonlinearFactorGraph()
-            for i in range(1, len(self.dts)):
-                g.add(self.between(i))
+    def motion_graph(self, est: np.ndarray | None = None, gate: bool = True) -> gtsam.NonlinearFactorGraph:
+        """The between factors of the whole sequence (means from ``est``'s local speeds
+        with ``smoother.speed_mean``) and its odometry factors (those that pass the gate
+        at ``est`` when ``gate``; all of them without an estimate or gate). The graph of
+        zero-mean factors without odometry is built once."""
+        speeds = self.speeds(est)
+        blind = not self.has_odometry and not speeds.any()
+        if blind:
+            g = getattr(self, "_motion", None)
+            if g is not None:
+                return g
+        g = gtsam.NonlinearFactorGraph()
+        for i in range(1, len(self.dts)):
+            g.add(self.between(i, float(speeds[i])))
+            if self.steps[i] is not None and (est is None or not gate or self.consistent(i, est)):
+                f = self.odometry(i, float(speeds[i]))
+                if f is not None:
+                    g.add(f)
+        if blind:
             self._motion = g
         return g
 
     def weak(self, i: int, pose: np.ndarray):
         return gtsam.PriorFactorPose2(i, gtsam.Pose2(float(pose[0]), float(pose[1]), float(pose[2])), self._weak)
+
+
+def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose b (3,) in the frame of pose a (3,): (forward, lateral, heading change)."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, float(wrap_rad(b[2] - a[2]))])
 
 
 def _values(poses: np.ndarray) -> gtsam.Values:
@@ -237,16 +291,54 @@ class SmoothResult:
     objective: float           # negative log posterior (SmootherTracker.objective)
 
 
+class PFSequenceStart:
+    """The smoother's start (``smoother.sequence_start``): the causal particle filter's
+    trajectory (run with the same measurements and odometry) and the most likely
+    candidate sequence (:mod:`carttrack.trackers.sequence`, Viterbi over the top-K
+    lists). Returns the starts by name and the particle filter's result."""
+
+    def __init__(self, pf: ParticleFilter, cfg: SmootherConfig, log_floor_density: float):
+        self.pf = pf
+        self.cfg = cfg
+        self.log_floor_density = float(log_floor_density)
+
+    def __call__(self, measurements: Measurements, terms: FrameTerms) -> tuple[dict[str, np.ndarray], PFResult]:
+        pf = self.pf.run(measurements, terms)
+        out = {"pf": np.column_stack([pf.pos_m, pf.heading_rad])}
+        sc = self.cfg.smoother
+        if sc.sequence_start and len(measurements) > 1:
+            chosen = candidate_sequence(terms, measurements.t_s, self.cfg.motion, sc.sequence_break_prob,
+                                        self.log_floor_density, math.radians(sc.min_heading_sigma_deg))
+            out["sequence"] = sequence_poses(terms, chosen, measurements.t_s)
+        return out, pf
+
+
 class SmootherTracker:
+    """A composition: the motion model (between and odometry factors), the measurement
+    model (unaries), and the start (:class:`PFSequenceStart`)."""
+
     name = "smoother"
 
-    def __init__(self, cfg: SmootherConfig, model: MeasurementModel, map_prior: MapPrior, seed: int = 0):
+    def __init__(self, cfg: SmootherConfig, model: MeasurementModel, map_prior: MapPrior, seed: int = 0,
+                 motion: CartMotionModel | None = None, start: PFSequenceStart | None = None):
         self.cfg = cfg
         self.model = model
         self.map = map_prior
         self.seed = int(seed)
         self.config_hash = config_hash(cfg)
-        self.pf = ParticleFilter(cfg, model, map_prior, seed)
+        self.motion = motion if motion is not None else CartMotionModel(
+            cfg.motion, math.radians(cfg.smoother.min_heading_sigma_deg))
+        self.start = start if start is not None else PFSequenceStart(
+            ParticleFilter(cfg, model, map_prior, seed, motion=CartMotionModel(cfg.motion)), cfg,
+            model.log_floor_density)
+
+    @property
+    def pf(self) -> ParticleFilter:
+        return self.start.pf
+
+    def factors(self, measurements: Measurements, terms: FrameTerms) -> "_Factors":
+        return _Factors(self.cfg, terms, measurements.t_s, self.motion,
+                        odometry_steps(measurements.odometry, len(measurements)))
 
     def _extra(self, **kw) -> dict:
         return {"tracker": self.name, "config_hash": self.config_hash, "seed": self.seed,
@@ -262,10 +354,8 @@ class SmootherTracker:
         may be passed to reuse its between factors."""
         n = len(meas)
         sc = self.cfg.smoother
-        fac = factors if factors is not None else _Factors(self.cfg, terms, meas.t_s)
-        motion = fac.motion_graph()
-        base = gtsam.NonlinearFactorGraph(motion)
-        base.add(fac.weak(0, init[0]))  # numerical anchor only: not part of the objective
+        fac = factors if factors is not None else self.factors(meas, terms)
+        weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
         est = init.copy()
         chosen = None
         params = gtsam.LevenbergMarquardtParams()
@@ -276,9 +366,12 @@ class SmootherTracker:
         rounds = 0
         converged = False
         values = _values(est)
-        graph = base
+        graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
+        graph.add(weak)
         for rounds in range(1, (sc.iterations if max_rounds is None else max_rounds) + 1):
-            graph = gtsam.NonlinearFactorGraph(base)
+            # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
+            graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
+            graph.add(weak)
             if sc.association == "em":
                 for f in fac.em_unaries(est, sc.min_responsibility).values():
                     graph.add(f)
@@ -301,7 +394,7 @@ class SmootherTracker:
         if chosen is None:
             k, inlier = terms.best_component(est[:, :2], est[:, 2])
             chosen = np.where(inlier, k, -1)
-        objective = self.objective(terms, est, meas.t_s, values, motion)
+        objective = self.objective(terms, est, meas.t_s, values, fac.motion_graph(est, gate=False))
         return SmoothResult(est, graph, values, chosen, rounds, converged, objective)
 
     def covariances(self, r: "SmoothResult") -> np.ndarray | None:
@@ -322,7 +415,8 @@ class SmootherTracker:
                   motion: gtsam.NonlinearFactorGraph | None = None) -> float:
         """Negative log posterior of a trajectory ``est`` (N, 3), up to a constant, under
         the exact models rather than the approximations optimised by gtsam: the motion
-        (between) factors' error plus the backward-motion penalty
+        (between and odometry) factors' error (odometry under its robust kernel, every
+        step: the gate only selects what is optimised) plus the backward-motion penalty
         (:func:`carttrack.trackers.motion.reverse_penalty`: the cart's forward step is a
         split normal, the between factor its symmetric approximation), minus the tempered
         mixture log-likelihood of every frame (not its robust Gaussian approximation).
@@ -330,35 +424,23 @@ class SmootherTracker:
         that anchors each start's graph is not part of it). ``values`` (``est`` as gtsam
         Values) and ``motion`` (the between factors) may be passed to save building them."""
         if motion is None:
-            motion = _Factors(self.cfg, terms, t_s).motion_graph()
+            motion = _Factors(self.cfg, terms, t_s, self.motion).motion_graph(est, gate=False)
         if values is None:
             values = _values(est)
-        return (float(motion.error(values)) + reverse_penalty(est, t_s, self.cfg.motion)
+        return (float(motion.error(values)) + self.motion.reverse_penalty(est, t_s)
                 - float(np.sum(terms.path_loglik(est[:, :2], est[:, 2]))))
-
-    def starts(self, measurements: Measurements, terms: FrameTerms, pf) -> dict[str, np.ndarray]:
-        """Initial trajectories: the particle filter's, and (``smoother.sequence_start``)
-        the most likely candidate sequence (:mod:`carttrack.trackers.sequence`)."""
-        out = {"pf": np.column_stack([pf.pos_m, pf.heading_rad])}
-        sc = self.cfg.smoother
-        if sc.sequence_start and len(measurements) > 1:
-            chosen = candidate_sequence(terms, measurements.t_s, self.cfg.motion, sc.sequence_break_prob,
-                                        self.model.log_floor_density, math.radians(sc.min_heading_sigma_deg))
-            out["sequence"] = sequence_poses(terms, chosen, measurements.t_s)
-        return out
 
     def track(self, measurements: Measurements) -> Trajectory:
         n = len(measurements)
         terms = self.model.prepare(measurements)
-        pf = self.pf.run(measurements, terms)
+        starts, pf = self.start(measurements, terms)
         if n == 0:
             return Trajectory(measurements.names, measurements.t_s.copy(), pf.pos_m, pf.heading_rad, pf.cov,
                               source=f"{measurements.source}/smoother-{self.config_hash}", extra=self._extra())
         sc = self.cfg.smoother
-        starts = self.starts(measurements, terms, pf)
         # several starts: a few rounds each, then the one with the lowest negative log posterior goes on
         first = sc.sequence_select_rounds if len(starts) > 1 else sc.iterations
-        fac = _Factors(self.cfg, terms, measurements.t_s)
+        fac = self.factors(measurements, terms)
         results = {name: self.smooth(measurements, terms, init, first, fac) for name, init in starts.items()}
         start = min(results, key=lambda name: results[name].objective)
         r = results[start]
@@ -392,7 +474,9 @@ class FixedLagSmootherTracker(SmootherTracker):
         init = np.column_stack([pf.pos_m, pf.heading_rad])
         k, inlier = terms.best_component(init[:, :2], init[:, 2])
         chosen = np.where(inlier, k, -1)
-        fac = _Factors(self.cfg, terms, t_s)
+        fac = self.factors(measurements, terms)
+        # the between factors' speed: the causal PF's speed state (smoother.speed_mean)
+        speeds = pf.speed_mps if self.cfg.smoother.speed_mean else np.zeros(n)
         if self.cfg.smoother.association == "em":  # each frame's factor from the causal PF estimate
             unary = fac.em_unaries(init, self.cfg.smoother.min_responsibility)
         else:
@@ -440,7 +524,12 @@ class FixedLagSmootherTracker(SmootherTracker):
             if i == 0:
                 graph.add(fac.weak(0, init[0]))
             else:
-                graph.add(fac.between(i))
+                graph.add(fac.between(i, float(speeds[i])))
+                # odometry where it agrees with the causal PF's estimate of frames i-1 and i (the gate)
+                if fac.steps[i] is not None and fac.consistent(i, init):
+                    f = fac.odometry(i, float(speeds[i]))
+                    if f is not None:
+                        graph.add(f)
             if i in unary:
                 graph.add(unary[i])
             vals = gtsam.Values()

@@ -14,6 +14,12 @@ chi-square gate ``ukf.gate_chi2``; when none is, the frame is predict-only. Afte
 at the frame's top-1 candidate (the only recovery a unimodal filter has).
 Measurement noise: the calibrated inlier sigmas (retrieval) or the candidate's own
 covariance times the calibrated ``cov_scale``.
+
+Odometry (``Measurements.odometry``) enters the prediction
+(:meth:`CartMotionModel.ukf_fx`, :meth:`CartMotionModel.ukf_process_cov`). Failure
+detection: when no candidate passes the gate after the odometry prediction, the frame is
+predicted again with the blind model from the same state; if a candidate passes then,
+the odometry step is taken for a failure and the blind prediction is kept.
 """
 from __future__ import annotations
 
@@ -27,7 +33,7 @@ from ..config import UKFConfig, config_hash
 from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .measurement_models import MeasurementModel
-from .motion import ukf_fx, ukf_process_cov
+from .motion import CartMotionModel, odometry_steps
 
 
 def residual_x(a, b):
@@ -70,11 +76,12 @@ def hx(x):
 class UKFTracker:
     name = "ukf"
 
-    def __init__(self, cfg: UKFConfig, model: MeasurementModel, seed: int = 0):
+    def __init__(self, cfg: UKFConfig, model: MeasurementModel, seed: int = 0, motion: CartMotionModel | None = None):
         self.cfg = cfg
         self.model = model
         self.seed = int(seed)  # the UKF is deterministic; kept for the common interface
         self.config_hash = config_hash(cfg)
+        self.motion = motion if motion is not None else CartMotionModel(cfg.motion)
 
     def _R(self, meas: Measurements, i: int, k: int) -> np.ndarray:
         if meas.cov is not None:
@@ -85,8 +92,7 @@ class UKFTracker:
     def _new_filter(self, meas: Measurements, i: int, k: int = 0) -> UnscentedKalmanFilter:
         u = self.cfg.ukf
         pts = MerweScaledSigmaPoints(4, alpha=u.alpha, beta=u.beta, kappa=u.kappa, subtract=residual_x)
-        mc = self.cfg.motion
-        f = UnscentedKalmanFilter(dim_x=4, dim_z=3, dt=1.0, hx=hx, fx=lambda x, dt: ukf_fx(x, dt, mc), points=pts,
+        f = UnscentedKalmanFilter(dim_x=4, dim_z=3, dt=1.0, hx=hx, fx=self.motion.ukf_fx, points=pts,
                                   x_mean_fn=state_mean, z_mean_fn=z_mean, residual_x=residual_x,
                                   residual_z=residual_z)
         f.x = np.array([meas.pos_m[i, k, 0], meas.pos_m[i, k, 1], meas.heading_rad[i, k], 0.3])
@@ -129,6 +135,8 @@ class UKFTracker:
         cov = np.zeros((n, 3, 3))
         used = np.full(n, -1)
         dts = frame_dt(meas.t_s)
+        steps = odometry_steps(measurements.odometry, n)
+        odom_used = np.zeros(n, bool)
         f = None
         since = 0.0
         for i in range(n):
@@ -137,11 +145,26 @@ class UKFTracker:
                 used[i] = 0
             else:
                 dt = float(dts[i])
-                f.Q = ukf_process_cov(dt, self.cfg.motion)
-                f.predict(dt=dt)
+                step = steps[i]
+                x0, p0 = (f.x.copy(), f.P.copy()) if step is not None else (None, None)
+                f.Q = self.motion.ukf_process_cov(dt, step)
+                f.predict(dt=dt, step=step)
                 f.P = ensure_psd(f.P)
                 sig_h = np.array([hx(s) for s in f.sigmas_f])
                 best, best_d2 = self._gate(meas, i, sig_h, f)
+                odom_used[i] = step is not None
+                if step is not None and best < 0:  # failure detection: does the blind prediction gate?
+                    x1, p1, s1 = f.x.copy(), f.P.copy(), f.sigmas_f.copy()
+                    f.x, f.P = x0, p0
+                    f.Q = self.motion.ukf_process_cov(dt, None)
+                    f.predict(dt=dt)
+                    f.P = ensure_psd(f.P)
+                    sig_b = np.array([hx(s) for s in f.sigmas_f])
+                    best_b, _ = self._gate(meas, i, sig_b, f)
+                    if best_b >= 0:
+                        best, odom_used[i] = best_b, False
+                    else:  # neither gates: keep the odometry prediction
+                        f.x, f.P, f.sigmas_f = x1, p1, s1
                 if best >= 0:
                     z = np.array([meas.pos_m[i, best, 0], meas.pos_m[i, best, 1], meas.heading_rad[i, best]])
                     f.update(z, R=self._R(meas, i, best))
@@ -162,4 +185,4 @@ class UKFTracker:
                           source=f"{measurements.source}/ukf-{self.config_hash}",
                           extra={"tracker": "ukf", "config_hash": self.config_hash, "seed": self.seed,
                                  "measurement_model": self.model.params(), "calibration": self.model.info,
-                                 "candidate": used})
+                                 "candidate": used, "odometry_used": odom_used})

@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..angles import wrap_rad
-from ..data import Video
-from ..measurement import Measurements
+from carttrack.angles import wrap_rad
+from carttrack.data import Video
+from carttrack.measurement import Measurements
 
 FRAME_STEP = 20  # 60 Hz clock, every 20th frame: 3 fps
 
