@@ -192,3 +192,41 @@ def calibration_pairs(store: Store, rng: np.random.Generator, n_videos: int = 3,
         tr = simulate_trajectory(store, n_frames, rng, video_id=10 + v)
         out.append((simulate_measurements(tr, store, rng, **meas_kw), tr.video(10 + v)))
     return out
+
+
+def simulate_odometry(traj: SimTrajectory, rng: np.random.Generator, sigma_theta_rad: float = math.radians(0.5),
+                      sigma_dir_rad: float = math.radians(5.0), outlier_prob: float = 0.0, direction: bool = True,
+                      metric_sigma_m: float | None = None, coherence_s: float = 2.0):
+    """Visual-odometry-like steps from the true trajectory: the heading change plus
+    Gaussian noise, the direction of the displacement in the earlier pose's frame (where
+    the cart moved at least 5 cm; none for a standing cart), or with ``metric_sigma_m``
+    the metric displacement; nothing across a time gap (> ``coherence_s``). With
+    ``outlier_prob`` a step is a gross failure: its heading change is off by 0.5-2.5 rad
+    (either sign) and its direction uniform. Returns the Odometry and the outlier mask."""
+    from carttrack.odometry import Odometry
+    n = len(traj.t_s)
+    od = Odometry.empty(n, "sim")
+    dth, sth = od.dtheta_rad.copy(), od.sigma_theta_rad.copy()
+    dpos, sxy = od.dpos_m.copy(), od.sigma_xy_m.copy()
+    dr, sdr = od.dir_rad.copy(), od.sigma_dir_rad.copy()
+    bad = np.zeros(n, bool)
+    for i in range(1, n):
+        if traj.t_s[i] - traj.t_s[i - 1] > coherence_s:
+            continue
+        h0 = traj.heading_rad[i - 1]
+        d = traj.pos_m[i] - traj.pos_m[i - 1]
+        fwd, lat = math.cos(h0) * d[0] + math.sin(h0) * d[1], -math.sin(h0) * d[0] + math.cos(h0) * d[1]
+        dth[i] = wrap_rad(traj.heading_rad[i] - h0) + sigma_theta_rad * rng.standard_normal()
+        sth[i] = sigma_theta_rad
+        if metric_sigma_m is not None:
+            dpos[i] = (fwd + metric_sigma_m * rng.standard_normal(), lat + metric_sigma_m * rng.standard_normal())
+            sxy[i] = metric_sigma_m
+        elif direction and math.hypot(fwd, lat) >= 0.05:
+            dr[i] = math.atan2(lat, fwd) + sigma_dir_rad * rng.standard_normal()
+            sdr[i] = sigma_dir_rad
+        if rng.random() < outlier_prob:
+            bad[i] = True
+            dth[i] += rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 2.5)
+            if np.isfinite(dr[i]):
+                dr[i] = rng.uniform(-math.pi, math.pi)
+    return Odometry(dth, sth, dpos, sxy, dr, sdr, "sim"), bad

@@ -246,8 +246,9 @@ def test_objective_is_the_same_for_every_start(ctx, seq):
     for init in (a, b):
         r = tr.smooth(meas, terms, init, 1)
         g = gtsam.NonlinearFactorGraph()
+        speeds = tr.motion.local_speeds(r.est, meas.t_s, tr.cfg.smoother.speed_window_s)  # the trajectory's own
         for i in range(1, len(meas)):
-            g.add(fac.between(i))
+            g.add(fac.between(i, float(speeds[i])))
         v = gtsam.Values()
         for i, p in enumerate(r.est):
             v.insert(i, gtsam.Pose2(*map(float, p)))
