@@ -21,6 +21,21 @@ Ranges: ``|t| <= T_LIMIT_S``, ``|x|, |y| <= COORD_LIMIT_M``, ``|score| <= SCORE_
 A UTF-8 byte-order mark before the header is ignored. Every rule broken is a
 :class:`~carttrack.errors.DataError` naming the file and the line.
 
+External odometry (wheel odometry, an IMU, a gyro) in a prediction file: optional
+columns ``odom_dtheta`` (rad, heading change since the previous frame),
+``odom_dx, odom_dy`` (m, displacement since the previous frame in the previous frame's
+body frame: x forward, y left; the two together), ``odom_sigma_theta`` (rad, std of
+``odom_dtheta``) and ``odom_sigma_xy`` (m, isotropic std of the displacement). Any
+subset with a value column is allowed (``odom_dtheta`` alone: a gyro); a missing sigma
+column means :data:`ODOM_SIGMA_THETA_RAD` / :data:`ODOM_SIGMA_XY_M`. Per frame, on its
+rank-0 row: an empty cell = no odometry for that step (the tracker falls back to its
+motion model); the first frame has no previous frame and must leave them empty; rows of
+rank > 0 must leave them empty (odometry belongs to the frame, not to a candidate); a
+sigma needs its value in the same row and a value its sigma (where the column exists),
+sigmas > 0; ``|odom_dtheta| <= 2 pi`` (wrapped to (-pi, pi]), ``|odom_dx|, |odom_dy| <=
+ODOM_STEP_LIMIT_M``. The result is the :class:`~carttrack.odometry.Odometry` of the
+returned :class:`Measurements` (``None`` without odometry columns).
+
 Round trip: every file :func:`write_trajectory` writes reads back with
 :func:`read_trajectory` (``t`` exactly; positions to 1e-6 m; covariances exactly, after
 lifting a singular one to positive definite; empty covariance fields mean unknown).
@@ -50,6 +65,10 @@ VAR_LIMIT = 1e30            # a variance (m^2, rad^2) at most this: beyond it me
 NAME_T_TOL_S = 1e-3         # an EgoCart name's time (frame / 60) and the t column may differ by this much
 COV_FLOOR_ABS = 1e-12       # written covariances: eigenvalues lifted to at least this (m^2, rad^2) ...
 COV_FLOOR_REL = 1e-9        # ... and this fraction of the largest, so the file reads back positive definite
+ODOM_COLUMNS = ["odom_dtheta", "odom_dx", "odom_dy", "odom_sigma_theta", "odom_sigma_xy"]
+ODOM_SIGMA_THETA_RAD = math.radians(1.0)  # odom_dtheta's std when the file has no odom_sigma_theta column
+ODOM_SIGMA_XY_M = 0.05      # the displacement's std when the file has no odom_sigma_xy column
+ODOM_STEP_LIMIT_M = 1e3     # |odom_dx|, |odom_dy| at most this
 
 
 def _num(x: float) -> str:
@@ -159,6 +178,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
                         f"{', '.join(c for c in POS_COV_COLUMNS if c not in have)}: the position covariance "
                         "needs cov_xx, cov_xy and cov_yy", line=1)
     has_rank = "rank" in have
+    odom_have = _odometry_header(path, have)
     frames: list[dict] = []
     for lineno, row in rows:
         if None in row:
@@ -214,6 +234,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
             rank = int(r)
         key = name if name is not None else row["t"].strip()
         cand = (x, y, h, score, cov)
+        odom = _odometry_cells(path, lineno, row, odom_have, rank, first=not frames) if odom_have else None
         if rank == 0:
             if name is not None and frames and frames[-1]["key"] == key:
                 raise DataError(path, f"duplicate frame {short_repr(key)}", line=lineno)
@@ -221,7 +242,7 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
                 what = "duplicate" if t == frames[-1]["t"] else "unsorted"
                 raise DataError(path, f"{what} time t={t:.10g}: times must increase from frame to frame "
                                 f"(previous frame t={frames[-1]['t']:.10g})", line=lineno)
-            frames.append({"key": key, "name": name, "t": t, "cands": [cand], "line": lineno})
+            frames.append({"key": key, "name": name, "t": t, "cands": [cand], "line": lineno, "odom": odom})
         else:
             if not frames or frames[-1]["key"] != key:
                 raise DataError(path, f"rank {rank} row for frame {short_repr(key)} does not follow its rank 0 row",
@@ -256,8 +277,75 @@ def read_predictions(path: str | Path, source: str | None = None, allow_unknown_
             if cov is not None:
                 cov[i, j] = c
     score[~valid] = np.nanmin(score[valid]) if valid.any() else 0.0
+    odometry = _odometry(frames, path) if odom_have else None
     return Measurements(tuple(names), np.array([f["t"] for f in frames]), pos, head, score, valid, cov,
-                        None, source or f"file:{path.name}" + (":scored" if "score" in have else ""))
+                        None, source or f"file:{path.name}" + (":scored" if "score" in have else ""),
+                        odometry=odometry)
+
+
+def _odometry_header(path: Path, have: set) -> set:
+    """The odometry columns of a header (empty set: none), checked for their pairings."""
+    od = {c for c in ODOM_COLUMNS if c in have}
+    if not od:
+        return od
+    if ("odom_dx" in od) != ("odom_dy" in od):
+        raise DataError(path, "header names one of odom_dx, odom_dy without the other", line=1)
+    if "odom_sigma_theta" in od and "odom_dtheta" not in od:
+        raise DataError(path, "header names odom_sigma_theta without odom_dtheta", line=1)
+    if "odom_sigma_xy" in od and "odom_dx" not in od:
+        raise DataError(path, "header names odom_sigma_xy without odom_dx, odom_dy", line=1)
+    return od
+
+
+def _odometry_cells(path: Path, lineno: int, row: dict, od: set, rank: int, first: bool):
+    """(dtheta, sigma_theta, dx, dy, sigma_xy) of one row, NaN where empty."""
+    cell = {c: row[c].strip() for c in od}
+    nan = math.nan
+    if all(v == "" for v in cell.values()):
+        return (nan,) * 5
+    given = ", ".join(c for c in ODOM_COLUMNS if cell.get(c))
+    if rank > 0:
+        raise DataError(path, f"rank {rank} row has odometry ({given}): odometry belongs to the frame's rank 0 row",
+                        line=lineno)
+    if first:
+        raise DataError(path, f"the first frame has odometry ({given}), but it has no previous frame: leave the "
+                        "odom_* cells of the first frame empty", line=lineno)
+    out = [nan] * 5
+    if cell.get("odom_dtheta"):
+        out[0] = float(wrap_rad(_float(path, lineno, row, "odom_dtheta", 2 * math.pi)))
+        out[1] = ODOM_SIGMA_THETA_RAD
+    if "odom_sigma_theta" in od:
+        if bool(cell["odom_sigma_theta"]) != bool(cell["odom_dtheta"]):
+            raise DataError(path, "odom_dtheta and odom_sigma_theta must be given together (both empty: no rotation "
+                            "for this step)", line=lineno)
+        if cell["odom_sigma_theta"]:
+            out[1] = _float(path, lineno, row, "odom_sigma_theta", 2 * math.pi)
+            if out[1] <= 0:
+                raise DataError(path, "odom_sigma_theta must be positive", line=lineno)
+    if "odom_dx" in od:
+        if bool(cell["odom_dx"]) != bool(cell["odom_dy"]):
+            raise DataError(path, "odom_dx and odom_dy must be given together (both empty: no displacement for this "
+                            "step)", line=lineno)
+        if cell["odom_dx"]:
+            out[2] = _float(path, lineno, row, "odom_dx", ODOM_STEP_LIMIT_M)
+            out[3] = _float(path, lineno, row, "odom_dy", ODOM_STEP_LIMIT_M)
+            out[4] = ODOM_SIGMA_XY_M
+        if "odom_sigma_xy" in od:
+            if bool(cell["odom_sigma_xy"]) != bool(cell["odom_dx"]):
+                raise DataError(path, "odom_dx, odom_dy and odom_sigma_xy must be given together", line=lineno)
+            if cell["odom_sigma_xy"]:
+                out[4] = _float(path, lineno, row, "odom_sigma_xy", ODOM_STEP_LIMIT_M)
+                if out[4] <= 0:
+                    raise DataError(path, "odom_sigma_xy must be positive", line=lineno)
+    return tuple(out)
+
+
+def _odometry(frames: list[dict], path: Path):
+    from .odometry import Odometry
+    a = np.array([f["odom"] for f in frames], float).reshape(len(frames), 5)
+    n = len(frames)
+    nan = np.full(n, np.nan)
+    return Odometry(a[:, 0], a[:, 1], a[:, 2:4].copy(), a[:, 4], nan.copy(), nan.copy(), f"file:{path.name}")
 
 
 def read_trajectory(path: str | Path) -> Trajectory:
