@@ -57,6 +57,12 @@ def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
         p.add_argument("--compare-verify", action="store_true",
                        help="evaluate the retrieval localizers both with and without verification in one run "
                             "(verified methods are named LOCALIZER+verify[+TRACKER])")
+    p.add_argument("--no-odometry", action="store_true",
+                   help="no visual odometry between consecutive frames for the tracker (on by default)")
+    if compare:
+        p.add_argument("--compare-odometry", action="store_true",
+                       help="run the trackers both without and with visual odometry in one run "
+                            "(with odometry named ...+odom+TRACKER)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -194,7 +200,7 @@ def cmd_run(args) -> int:
         _check_outputs([("plot", out.with_suffix(".png"))])
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress, verify=False if args.no_verify else None,
-                    verify_config=args.verify_config)
+                    verify_config=args.verify_config, odometry=not args.no_odometry)
     write_trajectory(out, res.trajectory)
     ev = res.measurements.evidence
     verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "
@@ -261,10 +267,13 @@ def cmd_evaluate(args) -> int:
     if args.compare_verify and args.no_verify:
         raise CarttrackError("--compare-verify and --no-verify exclude each other")
     verify = "both" if args.compare_verify else (False if args.no_verify else None)
+    if args.compare_odometry and args.no_odometry:
+        raise CarttrackError("--compare-odometry and --no-odometry exclude each other")
+    odometry = "both" if args.compare_odometry else not args.no_odometry
     ds, origin, _ = _dataset(args)
     ev = evaluate_lovo(ds, locs, trks, args.k, cache, args.seed, videos,
                        args.config_dir, progress=not args.no_progress, verify=verify,
-                       verify_config=args.verify_config)
+                       verify_config=args.verify_config, odometry=odometry)
     for line in ev.notes + ev.skipped:
         print(line)
     baseline = f"{locs[0]}+tc" if "tc" in trks else None

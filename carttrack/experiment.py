@@ -24,7 +24,7 @@ from .data import Dataset
 from .evaluation import frame_errors, lovo_folds, stats_from_errors
 from .localizers.registry import REGRESSION_NAMES, make_localizer
 from .measurement import Trajectory
-from .pipeline import CALIBRATED_LOCALIZERS, make_geometry, store_context, verify_default
+from .pipeline import CALIBRATED_LOCALIZERS, make_geometry, make_odometry, store_context, verify_default
 from .pose import lower_bound_errors, lower_bound_rows
 from .trackers import make_tracker
 
@@ -145,6 +145,14 @@ def verify_modes(localizer: str, verify) -> tuple[bool, ...]:
     return (verify_default(localizer, verify),)
 
 
+def odometry_modes(odometry) -> tuple[bool, ...]:
+    """The odometry settings the trackers are evaluated with: ``odometry`` None or True
+    (on, the default), False, or ``"both"`` (without and with, compared in one run)."""
+    if odometry == "both":
+        return (False, True)
+    return (odometry is None or bool(odometry),)
+
+
 def verified_fold(fold: FoldLocalization, geometry, video, refs) -> FoldLocalization:
     """The fold's measurements (and temporal-constraint ones) geometrically verified."""
     return replace(fold, meas=geometry.verify(fold.meas, video, refs),
@@ -155,7 +163,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
                   localize_fold=None, verify=None, verify_config: Path | None = None,
-                  geometry=None) -> Evaluation:
+                  geometry=None, odometry=None, visual_odometry=None) -> Evaluation:
     """``calibrate``: None = the policy of :func:`calibrates` (the same as ``run``'s); True or
     False forces calibration pairs on or off for every localizer (off: the config's
     default measurement scales). A tracker that does not apply to a localizer (``tc`` on a
@@ -169,7 +177,14 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     calibrated on the fold's reference videos; ``verify_config`` its TOML, or a ready
     ``geometry`` (:class:`carttrack.geometry.service.GeometricVerification`, shared, so
     its timings can be read afterwards). With ``"both"`` the verified methods are named
-    ``LOCALIZER+verify[+TRACKER]``."""
+    ``LOCALIZER+verify[+TRACKER]``.
+
+    ``odometry`` (see :func:`odometry_modes`): visual odometry between consecutive frames
+    for the trackers (of the query and of every calibration pair), on by default;
+    ``visual_odometry`` a ready :class:`carttrack.geometry.odometry.VisualOdometry`
+    (default: built from ``verify_config``). With ``"both"`` the trackers run without and
+    with it on the same measurements, the latter named ``...+odom+TRACKER``; ``none`` and
+    ``tc`` do not use odometry and are listed once."""
     ev = Evaluation()
     plan = {}
     for lname in localizers:
@@ -193,6 +208,10 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     runs = [(lname, v) for lname in localizers for v in verify_modes(lname, verify)]
     if geometry is None and any(v for _, v in runs):
         geometry = make_geometry(cache_dir, verify_config, progress, seed)
+    odo_modes = odometry_modes(odometry)
+    needs_odometry = any(o for o in odo_modes) and any(t not in ("none", "tc") for ts in plan.values() for t in ts)
+    if visual_odometry is None and needs_odometry:
+        visual_odometry = make_odometry(cache_dir, verify_config, progress, seed)
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
@@ -202,6 +221,9 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
             old = ev.lower_bound.get(a)
             ev.lower_bound[a] = (pe, oe) if old is None else (np.concatenate([old[0], pe]), np.concatenate([old[1], oe]))
         folds = {}
+        vo_query = None
+        if needs_odometry:
+            vo_query = visual_odometry.estimate(video, refs)
         for lname, verified in runs:
             with_tc = "tc" in plan[lname]
             if lname in folds:  # the same fold localization, verified this time
@@ -216,25 +238,33 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                 fold = verified_fold(fold, geometry, video, refs)
             label = f"{lname}+verify" if verified and verify == "both" else lname
             ctx = None
-            for tname in plan[lname]:
-                if tname == "tc":
-                    traj, secs = fold.tc.best(), fold.tc_seconds
-                elif tname == "none":
-                    traj, secs = fold.meas.best(), fold.seconds
-                else:
-                    if ctx is None:
-                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
-                                            progress=progress, geometry=geometry if verified else None)
-                    ctx.config_path = tracker_config_path(config_dir, tname)
-                    tracker = make_tracker(tname, ctx)
-                    t0 = time.perf_counter()
-                    traj = tracker.track(fold.meas)
-                    secs = time.perf_counter() - t0
-                pe, oe = frame_errors(traj, video)
-                r = MethodResult(method_name(label, tname), video.video_id, pe, oe, secs, traj)
-                ev.results.append(r)
-                log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
-                         pe.mean(), oe.mean(), r.fps)
+            for odo in odo_modes:
+                for tname in plan[lname]:
+                    if tname in ("none", "tc") and odo != odo_modes[0]:
+                        continue  # they do not use odometry: listed once
+                    if tname == "tc":
+                        traj, secs = fold.tc.best(), fold.tc_seconds
+                    elif tname == "none":
+                        traj, secs = fold.meas.best(), fold.seconds
+                    else:
+                        if ctx is None:  # calibration pairs with odometry (dropped again when it is off)
+                            ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
+                                                progress=progress, geometry=geometry if verified else None,
+                                                odometry=visual_odometry if needs_odometry else None)
+                        tctx = ctx if odo else replace(ctx, calibration=[(replace(m, odometry=None), v)
+                                                                         for m, v in ctx.calibration])
+                        tctx.config_path = tracker_config_path(config_dir, tname)
+                        tracker = make_tracker(tname, tctx)
+                        meas = replace(fold.meas, odometry=vo_query if odo else None)
+                        t0 = time.perf_counter()
+                        traj = tracker.track(meas)
+                        secs = time.perf_counter() - t0
+                    pe, oe = frame_errors(traj, video)
+                    mlabel = f"{label}+odom" if odo and odometry == "both" and tname not in ("none", "tc") else label
+                    r = MethodResult(method_name(mlabel, tname), video.video_id, pe, oe, secs, traj)
+                    ev.results.append(r)
+                    log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
+                             pe.mean(), oe.mean(), r.fps)
     return ev
 
 
