@@ -59,6 +59,8 @@ def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
                             "(verified methods are named LOCALIZER+verify[+TRACKER])")
     p.add_argument("--no-odometry", action="store_true",
                    help="no visual odometry between consecutive frames for the tracker (on by default)")
+    p.add_argument("--odometry-config", type=Path, default=None,
+                   help="visual odometry config TOML (default: configs/odometry.toml's values)")
     if compare:
         p.add_argument("--compare-odometry", action="store_true",
                        help="run the trackers both without and with visual odometry in one run "
@@ -200,7 +202,8 @@ def cmd_run(args) -> int:
         _check_outputs([("plot", out.with_suffix(".png"))])
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress, verify=False if args.no_verify else None,
-                    verify_config=args.verify_config, odometry=not args.no_odometry)
+                    verify_config=args.verify_config, odometry=not args.no_odometry,
+                    odometry_config=args.odometry_config)
     write_trajectory(out, res.trajectory)
     ev = res.measurements.evidence
     verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "
@@ -273,7 +276,7 @@ def cmd_evaluate(args) -> int:
     ds, origin, _ = _dataset(args)
     ev = evaluate_lovo(ds, locs, trks, args.k, cache, args.seed, videos,
                        args.config_dir, progress=not args.no_progress, verify=verify,
-                       verify_config=args.verify_config, odometry=odometry)
+                       verify_config=args.verify_config, odometry=odometry, odometry_config=args.odometry_config)
     for line in ev.notes + ev.skipped:
         print(line)
     baseline = f"{locs[0]}+tc" if "tc" in trks else None

@@ -163,7 +163,8 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
                   localize_fold=None, verify=None, verify_config: Path | None = None,
-                  geometry=None, odometry=None, visual_odometry=None) -> Evaluation:
+                  geometry=None, odometry=None, visual_odometry=None,
+                  odometry_config: Path | None = None) -> Evaluation:
     """``calibrate``: None = the policy of :func:`calibrates` (the same as ``run``'s); True or
     False forces calibration pairs on or off for every localizer (off: the config's
     default measurement scales). A tracker that does not apply to a localizer (``tc`` on a
@@ -182,7 +183,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     ``odometry`` (see :func:`odometry_modes`): visual odometry between consecutive frames
     for the trackers (of the query and of every calibration pair), on by default;
     ``visual_odometry`` a ready :class:`carttrack.geometry.odometry.VisualOdometry`
-    (default: built from ``verify_config``). With ``"both"`` the trackers run without and
+    (default: built from ``odometry_config``, a TOML, or the defaults). With ``"both"`` the trackers run without and
     with it on the same measurements, the latter named ``...+odom+TRACKER``; ``none`` and
     ``tc`` do not use odometry and are listed once."""
     ev = Evaluation()
@@ -211,7 +212,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     odo_modes = odometry_modes(odometry)
     needs_odometry = any(o for o in odo_modes) and any(t not in ("none", "tc") for ts in plan.values() for t in ts)
     if visual_odometry is None and needs_odometry:
-        visual_odometry = make_odometry(cache_dir, verify_config, progress, seed)
+        visual_odometry = make_odometry(cache_dir, odometry_config, progress, seed)
     for video, refs in lovo_folds(dataset, videos):
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m

@@ -88,12 +88,13 @@ def make_geometry(cache_dir, verify_config: Path | None = None, progress: bool =
 def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: str = "none", k: int = 10,
               cache_dir: Path | None = None, seed: int = 0, config_path: Path | None = None,
               progress: bool = False, verify: bool | None = None, verify_config: Path | None = None,
-              odometry: bool = True) -> RunResult:
+              odometry: bool = True, odometry_config: Path | None = None) -> RunResult:
     """``verify``: geometric verification of the candidates (None: on for the retrieval
     localizers); ``verify_config``: its TOML (default: the ``VerifyConfig`` defaults,
-    mirrored by ``configs/verify.toml``), which also configures the visual odometry.
-    ``odometry``: visual odometry between consecutive frames for the tracker (on by
-    default; not computed for ``none`` and ``tc``, which do not use it)."""
+    mirrored by ``configs/verify.toml``). ``odometry``: visual odometry between
+    consecutive frames for the tracker (on by default; not computed for ``none`` and
+    ``tc``, which do not use it); ``odometry_config``: its TOML (default: the
+    ``OdometryConfig`` defaults, mirrored by ``configs/odometry.toml``)."""
     video = dataset.video(video_id)
     reference = reference_for(dataset, video_id)
     geometry = make_geometry(cache_dir, verify_config, progress, seed) if verify_default(localizer, verify) else None
@@ -108,7 +109,7 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     if geometry is not None:
         meas = geometry.verify(meas, video, reference)
     ctx = None
-    vo = make_odometry(cache_dir, verify_config, progress, seed) if odometry and tracker != "none" else None
+    vo = make_odometry(cache_dir, odometry_config, progress, seed) if odometry and tracker != "none" else None
     if vo is not None:
         meas = replace(meas, odometry=vo.estimate(video, reference))
     if tracker != "none":
