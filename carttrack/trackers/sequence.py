@@ -27,6 +27,11 @@ over the whole video, which needs no start at all:
   confident look-alike. A path may start and end anywhere (earlier / later frames
   outliers).
 
+With odometry (``Measurements.odometry``) the heading change of a transition whose
+steps all have a measured rotation is rather the sum of those rotations:
+``log[(1 - q) N(dh; sum dtheta, var) + q N(dh; 0, blind var)]`` with ``q =
+motion.odometry_outlier_prob`` (a wrong odometry step cannot force a wrong path).
+
 O(N S K^2) time for S = ``max_skip``, O(N K + S BLOCK K^2) memory.
 """
 from __future__ import annotations
@@ -37,6 +42,7 @@ import numpy as np
 
 from ..angles import wrap_rad
 from ..config import MotionConfig
+from ..odometry import Odometry
 from .measurement_models import LOG2PI, FrameTerms
 from .motion import between_sigmas
 
@@ -46,7 +52,7 @@ BLOCK = 1024          # frames whose transitions are computed at once (memory: s
 
 def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig, break_prob: float,
                        log_floor_density: float, min_heading_sigma_rad: float = 0.0,
-                       max_skip: int = 10) -> np.ndarray:
+                       max_skip: int = 10, odometry: Odometry | None = None) -> np.ndarray:
     """Index of the chosen candidate per frame (N,), -1 for a frame declared an
     outlier, by Viterbi (see the module doc). A transition may skip up to
     ``max_skip - 1`` outlier frames; each skipped frame scores its outlier floor."""
@@ -80,10 +86,17 @@ def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig,
     back_i = np.full((n, kk), -1, dtype=int)
     back_k = np.full((n, kk), -1, dtype=int)
     cols = np.arange(kk)
+    odo = None
+    if odometry is not None and odometry.has_rotation.any():
+        known = odometry.has_rotation
+        # cumulative sums over steps: sum of steps a+1..b = c[b] - c[a]; a span is measured when no step is missing
+        odo = (np.cumsum(np.where(known, odometry.dtheta_rad, 0.0)),
+               np.cumsum(np.where(known, odometry.sigma_theta_rad, 0.0) ** 2), np.cumsum(~known),
+               float(motion.odometry_outlier_prob))
     for b0 in range(1, n, BLOCK):
         b1 = min(b0 + BLOCK, n)
         trans = _transitions(terms, t, b0, b1, skip, motion, min_heading_sigma_rad, mvar_pos, mvar_h, c_out,
-                             log_keep, log_break)
+                             log_keep, log_break, odo)
         for b in range(b0, b1):
             m = min(skip, b)
             a = b - np.arange(1, m + 1)                                         # (m,) earlier frames
@@ -104,7 +117,7 @@ def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig,
 
 def _transitions(terms: FrameTerms, t: np.ndarray, b0: int, b1: int, skip: int, motion: MotionConfig,
                  min_heading_sigma_rad: float, mvar_pos, mvar_h, c_out, log_keep: float,
-                 log_break: float) -> np.ndarray:
+                 log_break: float, odo=None) -> np.ndarray:
     """Transition log-densities into frames [b0, b1) from each of their ``skip``
     predecessors, (skip, b1 - b0, K_prev, K) (-inf before the first frame), including
     the outlier floors of the frames skipped in between."""
@@ -129,6 +142,18 @@ def _transitions(terms: FrameTerms, t: np.ndarray, b0: int, b1: int, skip: int, 
         vl = sig[:, 1, None, None] ** 2 + mp
         vh = sig[:, 2, None, None] ** 2 + mvar_h[bs - off][..., None] + mvar_h[bs][:, None, :]
         lg = -0.5 * (fwd * fwd / vp + lat * lat / vl + dh * dh / vh) - 0.5 * (np.log(vp * vl * vh) + 3 * LOG2PI)
+        if odo is not None:
+            csum, cvar, cmiss, q = odo
+            span = (cmiss[bs] - cmiss[bs - off]) == 0                            # (M,) every step measured
+            if span.any() and q < 1.0:
+                mh = mvar_h[bs - off][..., None] + mvar_h[bs][:, None, :]
+                vo = (cvar[bs] - cvar[bs - off])[:, None, None] + mh
+                r = wrap_rad(dh - (csum[bs] - csum[bs - off])[:, None, None])
+                l_pos = -0.5 * (fwd * fwd / vp + lat * lat / vl) - 0.5 * (np.log(vp * vl) + 2 * LOG2PI)
+                l_odo = -0.5 * r * r / vo - 0.5 * (np.log(vo) + LOG2PI)
+                l_blind = -0.5 * dh * dh / vh - 0.5 * (np.log(vh) + LOG2PI)
+                mixed = l_pos + (np.logaddexp(math.log1p(-q) + l_odo, math.log(q) + l_blind) if q > 0 else l_odo)
+                lg = np.where(span[:, None, None], mixed, lg)
         skipped = (c_out[bs] - c_out[bs - off + 1])[:, None, None]
         out[off - 1, bs - b0] = np.logaddexp(log_keep + lg, log_break) + skipped
     return out

@@ -295,7 +295,8 @@ class PFSequenceStart:
     """The smoother's start (``smoother.sequence_start``): the causal particle filter's
     trajectory (run with the same measurements and odometry) and the most likely
     candidate sequence (:mod:`carttrack.trackers.sequence`, Viterbi over the top-K
-    lists). Returns the starts by name and the particle filter's result."""
+    lists, with the odometry's heading changes). Returns the starts by name and the
+    particle filter's result."""
 
     def __init__(self, pf: ParticleFilter, cfg: SmootherConfig, log_floor_density: float):
         self.pf = pf
@@ -308,7 +309,8 @@ class PFSequenceStart:
         sc = self.cfg.smoother
         if sc.sequence_start and len(measurements) > 1:
             chosen = candidate_sequence(terms, measurements.t_s, self.cfg.motion, sc.sequence_break_prob,
-                                        self.log_floor_density, math.radians(sc.min_heading_sigma_deg))
+                                        self.log_floor_density, math.radians(sc.min_heading_sigma_deg),
+                                        odometry=measurements.odometry)
             out["sequence"] = sequence_poses(terms, chosen, measurements.t_s)
         return out, pf
 
