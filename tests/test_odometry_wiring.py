@@ -53,3 +53,16 @@ def test_evaluate_with_and_without_odometry(tmp_path, tiny_dataset):
     vo2 = FakeVisualOdometry()
     ev2 = evaluate_lovo(ds, ("cnn",), ("none",), k=3, cache_dir=tmp_path / "c", verify=False, visual_odometry=vo2)
     assert vo2.calls == [] and set(ev2.methods) == {"cnn"}  # no tracker uses it: not computed
+
+
+def test_cli_odometry_switches(tmp_path, tiny_dataset, capsys):
+    from carttrack.cli import main
+    from carttrack.io import read_trajectory
+    out_on, out_off = tmp_path / "on.csv", tmp_path / "off.csv"
+    common = ["--data", str(tiny_dataset), "--cache", str(tmp_path / "c"), "--no-progress", "--tracker", "pf", "--k", "3"]
+    assert main(["run", "1", "--out", str(out_on), *common]) == 0
+    assert main(["run", "1", "--out", str(out_off), "--no-odometry", *common]) == 0
+    assert len(read_trajectory(out_on)) == len(read_trajectory(out_off))
+    assert main(["evaluate", "--data", str(tiny_dataset), "--out-dir", str(tmp_path / "e"), "--trackers", "none",
+                 "--compare-odometry", "--no-odometry", "--cache", str(tmp_path / "c")]) == 2
+    assert "exclude each other" in capsys.readouterr().err
