@@ -96,9 +96,10 @@ def odometry_table(ds, timed: TimedOdometry, videos) -> str:
         derr = np.degrees(np.abs(wrap_rad(od.dir_rad[okd] - tdir[okd])))
         secs = [s for q, n, s in timed.calls if q == v]
         ms = 1e3 * secs[0] / len(video.names) if secs else float("nan")
-        out.append(f"| {v} | {ok.mean():.1%} | {err.mean():.2f} / {np.median(err):.2f} / {np.percentile(err, 95):.2f} | "
-                   f"{np.degrees(np.abs(true[ok])).mean():.2f} | {od.has_direction.mean():.1%} | "
-                   f"{np.median(derr) if len(derr) else float('nan'):.1f} | {ms:.1f} |".replace("%", " %"))
+        rot = (f"{err.mean():.2f} / {np.median(err):.2f} / {np.percentile(err, 95):.2f} | "
+               f"{np.degrees(np.abs(true[ok])).mean():.2f}") if len(err) else "- | -"
+        out.append(f"| {v} | {ok.mean():.1%} | {rot} | {od.has_direction.mean():.1%} | "
+                   f"{f'{np.median(derr):.1f}' if len(derr) else '-'} | {ms:.1f} |".replace("%", " %"))
     return "\n".join(out) + "\n"
 
 
