@@ -134,7 +134,7 @@ class SmootherSection:
                                          # the result with the lower negative log posterior
     sequence_break_prob: float = 0.05    # Viterbi: probability that consecutive chosen candidates are unrelated
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
-    speed_mean: bool = True              # between factors' mean: the local speed of the estimate ahead (no pull at the ends), not zero
+    speed_mean: bool = True              # between factors' mean: the PF trajectory's local speed ahead (no pull at the ends), not zero
     speed_window_s: float = 1.5          # speed_mean: the local speed is the mean forward speed over +- this long
 
 

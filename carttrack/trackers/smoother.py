@@ -168,11 +168,26 @@ class _Factors:
         nm = gtsam.noiseModel.Robust.Create(self._odom_kernel, gtsam.noiseModel.Gaussian.Covariance(cov))
         return gtsam.BetweenFactorPose2(i - 1, i, gtsam.Pose2(float(mean[0]), float(mean[1]), float(mean[2])), nm)
 
+    fixed_speeds: np.ndarray | None = None  # set by :meth:`speeds_from`: the same for every start and round
+
+    def speeds_from(self, est: np.ndarray) -> None:
+        """Fix the between factors' speeds to the local speeds of ``est`` (the particle
+        filter's trajectory): every start and every round then optimises the same
+        motion factors, and their objectives compare (a start's own speeds would let a
+        jumpy start absorb its jumps)."""
+        if self.cfg.smoother.speed_mean:
+            self.fixed_speeds = self.motion.local_speeds(est, self.t_s, self.cfg.smoother.speed_window_s)
+
     def speeds(self, est: np.ndarray | None) -> np.ndarray:
         """Per step the forward speed of the between factors' mean (N,): 0 (the zero-mean
-        factor) unless ``smoother.speed_mean``, then the local speed of ``est``
+        factor) unless ``smoother.speed_mean``, then the fixed speeds of
+        :meth:`speeds_from`, else the local speed of ``est``
         (:meth:`CartMotionModel.local_speeds`)."""
-        if est is None or not self.cfg.smoother.speed_mean:
+        if not self.cfg.smoother.speed_mean:
+            return np.zeros(len(self.dts))
+        if self.fixed_speeds is not None:
+            return self.fixed_speeds
+        if est is None:
             return np.zeros(len(self.dts))
         return self.motion.local_speeds(est, self.t_s, self.cfg.smoother.speed_window_s)
 
@@ -443,6 +458,7 @@ class SmootherTracker:
         # several starts: a few rounds each, then the one with the lowest negative log posterior goes on
         first = sc.sequence_select_rounds if len(starts) > 1 else sc.iterations
         fac = self.factors(measurements, terms)
+        fac.speeds_from(starts["pf"])  # speed_mean: the PF trajectory's local speeds, for every start
         results = {name: self.smooth(measurements, terms, init, first, fac) for name, init in starts.items()}
         start = min(results, key=lambda name: results[name].objective)
         r = results[start]
