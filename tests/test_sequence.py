@@ -34,6 +34,35 @@ def model(**kw):
                                "power": 1.0, **kw})
 
 
+def test_sequence_follows_the_odometry_heading():
+    """A cart turning on the spot by 25 deg per frame; each frame has the true pose and
+    the same place facing the first frame's heading (no turn), each ranked first on
+    about half the frames. Blind, the random-walk heading prefers not turning; with the
+    measured heading change the path takes the turning candidates."""
+    from carttrack.odometry import Odometry
+    rng = np.random.default_rng(1)
+    n = 40
+    t = np.arange(n) / 3.0
+    head = np.radians(25.0) * np.arange(n)
+    cp = np.zeros((n, 2, 2))
+    ch = np.zeros((n, 2))
+    truth_rank = (rng.random(n) < 0.5).astype(int)
+    for i in range(n):
+        r = truth_rank[i]
+        ch[i, r], ch[i, 1 - r] = head[i], 0.0
+    meas = meas_from(t, cp, ch, np.tile([0.93, 0.92], (n, 1)))
+    terms = model(sigma_heading_rad=math.radians(10)).prepare(meas)
+    od = Odometry.empty(n)
+    dth = np.r_[np.nan, np.full(n - 1, np.radians(25.0))]
+    od = Odometry(dth, np.where(np.isnan(dth), np.nan, np.radians(0.5)), od.dpos_m, od.sigma_xy_m, od.dir_rad,
+                  od.sigma_dir_rad)
+    args = (terms, t, MotionConfig(), 0.05, -math.log(600 * 2 * math.pi))
+    blind = candidate_sequence(*args)
+    with_odo = candidate_sequence(*args, odometry=od)
+    assert (with_odo == truth_rank).mean() > 0.9
+    assert (blind == truth_rank).mean() < 0.75
+
+
 def test_sequence_prefers_a_consistent_run_over_confident_jumps():
     """Frame by frame the top candidate alternates between the track and random far
     places (higher score); the Viterbi path keeps the consistent track."""
