@@ -6,7 +6,7 @@ localizer's top-K candidates are used as they are and geometrically verified, an
 tracker runs on both without and with visual odometry
 (:class:`carttrack.geometry.odometry.VisualOdometry`, estimated for the query against
 the fold's reference videos and for every calibration pair against the other reference
-videos): one :func:`carttrack.experiment.evaluate_lovo` run with ``verify="both"`` and
+videos): one :func:`carttrack.protocol.evaluate_lovo` run with ``verify="both"`` and
 ``odometry="both"``, so every method sees the same frames. Reported per video and
 pooled: mean / median position error, mean orientation error, share > 2 m, and the
 mean error over the first and last 10 frames against the video's mean (the ends of a
@@ -31,7 +31,7 @@ import numpy as np
 from carttrack.angles import wrap_rad
 from carttrack.cache import atomic_write_text, default_cache_dir
 from carttrack.data import load_dataset
-from carttrack.experiment import evaluate_lovo
+from carttrack.protocol import evaluate_lovo
 
 VIDEOS = (0, 1, 2, 4, 6)
 TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--cache", type=Path, default=None)
     args = ap.parse_args(argv)
-    from carttrack.pipeline import make_geometry, make_odometry
+    from carttrack.protocol import make_geometry, make_odometry
     cache = args.cache or default_cache_dir()
     ds = load_dataset(args.data)
     videos = [int(v) for v in args.videos.split(",")]

@@ -6,7 +6,7 @@ import numpy as np
 
 from carttrack.angles import wrap_rad
 from carttrack.data import load_dataset
-from carttrack.experiment import evaluate_lovo, odometry_modes
+from carttrack.protocol import evaluate_lovo, odometry_modes
 from carttrack.odometry import Odometry
 
 

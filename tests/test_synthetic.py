@@ -11,6 +11,9 @@ import numpy as np
 import pytest
 
 from carttrack import synthetic as S
+from carttrack.synthetic import dataset as synthetic_dataset
+from carttrack.synthetic.render import _Store, _store
+from carttrack.synthetic.tours import _poses_cached
 
 SMALL = S.SyntheticConfig(size="small", seed=0)
 NAME_V0 = re.compile(r"^(\d{6})\.jpg$")
@@ -143,8 +146,8 @@ def test_images_decode(store):
 
 
 def test_deterministic(store, tmp_path):
-    S._store.cache_clear()
-    S._poses_cached.cache_clear()
+    _store.cache_clear()
+    _poses_cached.cache_clear()
     other = S.generate_store(tmp_path / "again", SMALL, progress=False)
     for f in ("training_list.csv", "testing_list_blind.csv"):
         assert (store / f).read_bytes() == (other / f).read_bytes(), f
@@ -252,7 +255,7 @@ def test_small_videos_overlap():
 
 
 def test_default_videos_cover_the_store():
-    from carttrack.pose import lower_bound_errors
+    from carttrack.metrics import lower_bound_errors
 
     cfg = S.SyntheticConfig()
     vids = _by_video(S.store_poses(cfg))
@@ -317,7 +320,7 @@ def test_ensure_reuses_existing(store, cache_dir, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("must not regenerate")
 
-    monkeypatch.setattr(S, "_write", boom)
+    monkeypatch.setattr(synthetic_dataset, "_write", boom)
     again = S.ensure_synthetic_store(cache_dir, SMALL, progress=False)
     assert again == store
     assert (store / "training_list.csv").stat().st_mtime_ns == mtime
@@ -336,7 +339,7 @@ def _fake_write(calls):
 
 def test_ensure_regenerates_incomplete(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(S, "_write", _fake_write(calls))
+    monkeypatch.setattr(synthetic_dataset, "_write", _fake_write(calls))
     cfg = S.SyntheticConfig(size="small", seed=7)
     path = S.synthetic_store_path(tmp_path, cfg)
     path.mkdir(parents=True)
@@ -350,7 +353,7 @@ def test_ensure_regenerates_incomplete(tmp_path, monkeypatch):
 
 
 def test_generate_replaces_existing(tmp_path, monkeypatch):
-    monkeypatch.setattr(S, "_write", _fake_write([]))
+    monkeypatch.setattr(synthetic_dataset, "_write", _fake_write([]))
     out = tmp_path / "store"
     out.mkdir()
     (out / "old.txt").write_text("old")
@@ -361,7 +364,7 @@ def test_generate_replaces_existing(tmp_path, monkeypatch):
 
 def test_generate_is_atomic_on_crash(tmp_path, monkeypatch):
     calls = {"n": 0}
-    real = S._Store.render
+    real = _Store.render
 
     def flaky(self, *a, **k):
         calls["n"] += 1
@@ -369,7 +372,7 @@ def test_generate_is_atomic_on_crash(tmp_path, monkeypatch):
             raise RuntimeError("crash in the middle")
         return real(self, *a, **k)
 
-    monkeypatch.setattr(S._Store, "render", flaky)
+    monkeypatch.setattr(_Store, "render", flaky)
     out = tmp_path / "crashy"
     with pytest.raises(RuntimeError):
         S.generate_store(out, SMALL, progress=False)
