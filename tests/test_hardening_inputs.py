@@ -217,7 +217,8 @@ def record_contexts(monkeypatch):
     import carttrack.protocol as ex
     seen = []
 
-    def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False, geometry=None):
+    def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False, geometry=None,
+                           odometry=None):
         from carttrack.trackers import StoreContext
         seen.append((lname, calibrate))
         return StoreContext(np.concatenate([r.pos_m for r in refs]), np.concatenate([r.heading_rad for r in refs]),
