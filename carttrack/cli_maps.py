@@ -101,7 +101,8 @@ def cmd_map(args, check_outputs, dataset_of) -> int:
     print(f"data: {origin}")
     t0 = time.perf_counter()
     build_store_map(ds, args.out, videos, args.localizer, args.k, cache, args.seed, verify=not args.no_verify,
-                    verify_config=args.verify_config, progress=not args.no_progress, index=args.index)
+                    verify_config=args.verify_config, progress=not args.no_progress, index=args.index,
+                    odometry_config=args.odometry_config, odometry=not args.no_odometry)
     m = _load_map(args.out)
     print(m.describe())
     print(f"store map written to {args.out} in {time.perf_counter() - t0:.1f} s")
@@ -130,8 +131,11 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
     check_tracker_options(args.tracker, args.config, args.k, "cnn")
     smap = _load_map(args.map)
     print(smap.describe())
+    if getattr(args, "odometry_config", None) is not None:
+        raise CarttrackError(f"--odometry-config {args.odometry_config}: the store map {args.map} fixes the visual "
+                             "odometry's config and calibration; rebuild the map with `map build --odometry-config`")
     runner = MapRunner(smap, cache, args.seed, progress=not args.no_progress, verify=False if args.no_verify else None,
-                       verify_config=args.verify_config, k=args.k)
+                       verify_config=args.verify_config, k=args.k, odometry=not args.no_odometry)
     truth = None
     if args.frames is not None:
         from .frames import load_frames

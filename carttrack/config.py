@@ -93,6 +93,11 @@ class MotionConfig:
     gap_heading_sigma_rad_per_s: float = non_negative(0.1)  # heading std per second of a gap beyond coherence_s
     max_gap_s: float = positive(600.0)  # a gap counts as at most this long: beyond it the cart may be anywhere (the noise stops growing)
     smoother_speed_sigma_mps: float = positive(0.45)  # smoother (no speed state): std of the forward step per second
+    odometry_outlier_prob: float = between(0.1, 0.0, 1.0)  # odometry: share of particles propagated blind each step (robust to a wrong step)
+    odometry_gate_sigmas: float = positive(4.0)  # odometry: a step further than this many sigmas from the estimate is left out
+    odometry_gate_slack_deg: float = non_negative(3.0)  # odometry: angle added (in quadrature) to its sigmas in that gate
+    odometry_gate_slack_m: float = non_negative(0.3)  # odometry: distance added (in quadrature) to a metric step's sigma in that gate
+    odometry_robust_k: float = positive(2.0)  # odometry: Cauchy kernel width of the smoothers' odometry factors, in sigmas
 
 
 @dataclass(frozen=True)
@@ -168,6 +173,8 @@ class SmootherSection:
                                          # the result with the lower negative log posterior
     sequence_break_prob: float = between(0.05, 0, 1, lo_open=True, hi_open=True)  # Viterbi: probability that consecutive chosen candidates are unrelated
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
+    speed_mean: bool = True              # between factors' mean: the PF trajectory's local speed ahead (no pull at the ends), not zero
+    speed_window_s: float = positive(1.5)  # speed_mean: the local speed is the mean forward speed over +- this long
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -183,12 +183,15 @@ def _fit_record(loc, video: Video, refs: list[Video], cpu_s: float, wall_s: floa
 # --- the trackers' store context ----------------------------------------------------
 
 def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k: int, seed: int = 0,
-                      progress: bool = False, geometry=None) -> list[tuple[Measurements, Video]]:
+                      progress: bool = False, geometry=None, odometry=None) -> list[tuple[Measurements, Video]]:
     """Leave-one-video-out *inside* the reference set: each reference video localized
     against the other reference videos, with its ground truth, for tracker calibration.
     With ``geometry`` (a :class:`carttrack.geometry.service.GeometricVerification`)
     each pair is verified against its own references, the camera calibrated on the
-    whole reference set, as the query's measurements will be."""
+    whole reference set, as the query's measurements will be. With ``odometry`` (a
+    :class:`carttrack.geometry.odometry.VisualOdometry`) each pair carries its visual
+    odometry, estimated against the other reference videos (as the query's is against
+    the reference set), so calibration sees what the query will see."""
     pairs = []
     if len(reference) < 2:
         return pairs
@@ -198,19 +201,27 @@ def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k:
         meas = folds.localize(localizer_name, r, others).measurements
         if geometry is not None:
             meas = geometry.verify(meas, r, others, camera_reference=reference)
+        if odometry is not None:
+            meas = replace(meas, odometry=odometry.estimate(r, others))
         pairs.append((meas, r))
     return pairs
 
 
 def store_context(localizer_name: str, reference: list[Video], cache_dir, k: int, seed: int = 0,
                   config_path: Path | None = None, calibrate: bool = True, progress: bool = False,
-                  geometry=None) -> StoreContext:
+                  geometry=None, odometry=None) -> StoreContext:
     """What a tracker knows of the store: the reference poses and, with ``calibrate``, the
     calibration pairs of :func:`calibration_pairs`."""
     return StoreContext(np.concatenate([v.pos_m for v in reference]),
                         np.concatenate([v.heading_rad for v in reference]),
-                        calibration_pairs(localizer_name, reference, cache_dir, k, seed, progress, geometry)
+                        calibration_pairs(localizer_name, reference, cache_dir, k, seed, progress, geometry, odometry)
                         if calibrate else [], config_path, seed)
+
+
+def make_odometry(cache_dir, config_path: Path | None = None, progress: bool = False, seed: int = 0):
+    """The visual odometry between consecutive frames (on by default for every tracker)."""
+    from .geometry.odometry import VisualOdometry
+    return VisualOdometry.from_file(config_path, cache_dir, progress, seed)
 
 
 def make_geometry(cache_dir, verify_config: Path | None = None, progress: bool = False, seed: int = 0):
@@ -287,11 +298,20 @@ def verify_modes(localizer: str, verify) -> tuple[bool, ...]:
     return (verify_default(localizer, verify),)
 
 
+def odometry_modes(odometry) -> tuple[bool, ...]:
+    """The odometry settings the trackers are evaluated with: ``odometry`` None or True
+    (on, the default), False, or ``"both"`` (without and with, compared in one run)."""
+    if odometry == "both":
+        return (False, True)
+    return (odometry is None or bool(odometry),)
+
+
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
                   fold_localizer: FoldLocalizer | None = None, verify=None, verify_config: Path | None = None,
-                  geometry=None) -> Evaluation:
+                  geometry=None, odometry=None, visual_odometry=None,
+                  odometry_config: Path | None = None) -> Evaluation:
     """Every method ``(localizer, --tracker option)`` (:meth:`Method.from_option`: ``tc`` is
     the temporal-constraint search) on every fold.
 
@@ -309,7 +329,14 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     calibrated on the fold's reference videos; ``verify_config`` its TOML, or a ready
     ``geometry`` (:class:`carttrack.geometry.service.GeometricVerification`, shared, so
     its timings can be read afterwards). With ``"both"`` the verified methods are named
-    ``LOCALIZER+verify[+TRACKER]``."""
+    ``LOCALIZER+verify[+TRACKER]``.
+
+    ``odometry`` (see :func:`odometry_modes`): visual odometry between consecutive frames
+    for the trackers (of the query and of every calibration pair), on by default;
+    ``visual_odometry`` a ready :class:`carttrack.geometry.odometry.VisualOdometry`
+    (default: built from ``odometry_config``, a TOML, or the defaults). With ``"both"``
+    the trackers run without and with it on the same measurements, the latter named
+    ``...+odom+TRACKER``; methods that do not track are listed once."""
     ev = Evaluation()
     plan: dict[str, list[Method]] = {}
     for lname in localizers:
@@ -334,8 +361,13 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     runs = [(lname, v) for lname in localizers for v in verify_modes(lname, verify)]
     if geometry is None and any(v for _, v in runs):
         geometry = make_geometry(cache_dir, verify_config, progress, seed)
+    odo_modes = odometry_modes(odometry)
+    needs_odometry = any(odo_modes) and any(m.tracks for ms in plan.values() for m in ms)
+    if visual_odometry is None and needs_odometry:
+        visual_odometry = make_odometry(cache_dir, odometry_config, progress, seed)
     folds = fold_localizer or FoldLocalizer(cache_dir, k, seed, progress)
     for video, refs in lovo_folds(dataset, videos):
+        vo_query = visual_odometry.estimate(video, refs) if needs_odometry else None
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
         lb = lower_bound_errors(video.pos_m, video.heading_rad, ev.ref_pos_m[video.video_id],
@@ -350,22 +382,30 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                                                 f.fresh) for h, f in searched.items()}
             label = f"{lname}+verify" if verified and verify == "both" else lname
             ctx = None
-            for method in plan[lname]:
-                fold = searched[method.search]
-                if not method.tracks:
-                    traj, secs = fold.measurements.best(), fold.seconds
-                else:
-                    if ctx is None:
-                        ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
-                                            progress=progress, geometry=geometry if verified else None)
-                    ctx.config_path = tracker_config_path(config_dir, method.tracker)
-                    tracker = make_tracker(method.tracker, ctx)
-                    t0 = time.perf_counter()
-                    traj = tracker.track(fold.measurements)
-                    secs = time.perf_counter() - t0
-                pe, oe = frame_errors(traj, video)
-                r = MethodResult(method.name(label), video.video_id, pe, oe, secs, traj)
-                ev.results.append(r)
-                log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
-                         pe.mean(), oe.mean(), r.fps)
+            for odo in odo_modes:
+                for method in plan[lname]:
+                    if not method.tracks and odo != odo_modes[0]:
+                        continue  # it does not use odometry: listed once
+                    fold = searched[method.search]
+                    if not method.tracks:
+                        traj, secs = fold.measurements.best(), fold.seconds
+                    else:
+                        if ctx is None:  # calibration pairs with odometry (dropped again when it is off)
+                            ctx = store_context(lname, refs, cache_dir, k, seed, calibrate=calibrates(lname, calibrate),
+                                                progress=progress, geometry=geometry if verified else None,
+                                                odometry=visual_odometry if needs_odometry else None)
+                        tctx = ctx if odo else replace(ctx, calibration=[(replace(m, odometry=None), v)
+                                                                         for m, v in ctx.calibration])
+                        tctx.config_path = tracker_config_path(config_dir, method.tracker)
+                        tracker = make_tracker(method.tracker, tctx)
+                        meas = replace(fold.measurements, odometry=vo_query if odo else None)
+                        t0 = time.perf_counter()
+                        traj = tracker.track(meas)
+                        secs = time.perf_counter() - t0
+                    pe, oe = frame_errors(traj, video)
+                    mlabel = f"{label}+odom" if odo and odometry == "both" and method.tracks else label
+                    r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj)
+                    ev.results.append(r)
+                    log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
+                             pe.mean(), oe.mean(), r.fps)
     return ev

@@ -4,14 +4,14 @@ localizers), then track it."""
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .data import Dataset, Video
 from .localizers.registry import make_localizer
 from .measurement import Measurements, Trajectory
 from .methods import Method, calibrates, search, verify_default
-from .protocol import make_geometry, reference_for, store_context
+from .protocol import make_geometry, make_odometry, reference_for, store_context
 from .trackers import make_tracker
 
 log = logging.getLogger(__name__)
@@ -27,11 +27,15 @@ class RunResult:
 
 def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: str = "none", k: int = 10,
               cache_dir: Path | None = None, seed: int = 0, config_path: Path | None = None,
-              progress: bool = False, verify: bool | None = None, verify_config: Path | None = None) -> RunResult:
+              progress: bool = False, verify: bool | None = None, verify_config: Path | None = None,
+              odometry: bool = True, odometry_config: Path | None = None) -> RunResult:
     """``tracker``: a ``--tracker`` option (a tracker name, or ``tc``: the temporal-constraint
     search, see :mod:`carttrack.methods`); ``verify``: geometric verification of the
     candidates (None: on for the retrieval localizers); ``verify_config``: its TOML
-    (default: the ``VerifyConfig`` defaults, mirrored by ``configs/verify.toml``)."""
+    (default: the ``VerifyConfig`` defaults, mirrored by ``configs/verify.toml``).
+    ``odometry``: visual odometry between consecutive frames for the tracker, of the
+    query and of every calibration pair (on by default; not computed without a
+    tracker); ``odometry_config``: its TOML (default: ``configs/odometry.toml``'s values)."""
     method = Method.from_option(localizer, tracker)
     video = dataset.video(video_id)
     reference = reference_for(dataset, video_id)
@@ -42,6 +46,9 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     if geometry is not None:
         meas = geometry.verify(meas, video, reference)
     ctx = None
+    vo = make_odometry(cache_dir, odometry_config, progress, seed) if odometry and method.tracks else None
+    if vo is not None:
+        meas = replace(meas, odometry=vo.estimate(video, reference))
     if method.tracks:
         # calibration pairs refit the localizer on every sub-reference set: cheap for the
         # retrieval CNN (cached features), hours for the trained localizers, which therefore
@@ -51,6 +58,6 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
             log.warning("tracker %s on localizer %s: default measurement scales (no calibration refits)",
                         tracker, localizer)
         ctx = store_context(localizer, reference, cache_dir, k, seed, config_path, calibrate=calibrate,
-                            progress=progress, geometry=geometry)
+                            progress=progress, geometry=geometry, odometry=vo)
     traj = make_tracker(method.tracker, ctx).track(meas)
     return RunResult(video, meas, traj, reference)

@@ -551,7 +551,7 @@ def reference_component(reference: list[Video], dataset_root) -> Component:
 def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None = None, localizer: str = "cnn",
                     k: int = 10, cache_dir: Path | None = None, seed: int = 0, verify: bool = True,
                     verify_config: Path | None = None, progress: bool = False, index: str | None = None,
-                    odometry_config: Path | None = None) -> dict:
+                    odometry_config: Path | None = None, odometry: bool = True) -> dict:
     """Map the store from its labelled ``videos`` (default: every labelled video) and
     write it to ``out``; returns the manifest. The references, index, camera and
     calibration pairs are exactly those ``carttrack run`` builds for a query video
@@ -583,7 +583,11 @@ def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None 
     cam = geo_for_features.camera(reference)
     sets = [geo_for_features.store.video_features(v) for v in reference]
     lf = concat_local_features(sets)
-    pairs = calibration_pairs(localizer, reference, cache_dir, k, seed, progress, geometry)
+    from .protocol import make_odometry
+    # the pairs carry their visual odometry, as run's calibration pairs do (a run against the
+    # map with --no-odometry drops it, as a run on the dataset with --no-odometry never adds it)
+    pairs = calibration_pairs(localizer, reference, cache_dir, k, seed, progress, geometry,
+                              make_odometry(cache_dir, odometry_config, progress, seed) if odometry else None)
     camera_meta = _camera_meta(cam)
     comps = {
         "reference": reference_component(reference, dataset.root),
@@ -593,10 +597,12 @@ def build_store_map(dataset: Dataset, out: str | Path, videos: list[int] | None 
                                      "keypoints_px": lf.keypoints_px, "descriptors": lf.descriptors}),
         "camera": Component({"camera": camera_meta, "info": cam.info}),
         "calibration": pairs_component(pairs, verify),
-        "odometry": odometry_component(reference, cache_dir, odometry_config, progress, seed),
     }
+    if odometry:  # optional component: a map built with --no-odometry tracks without it
+        comps["odometry"] = odometry_component(reference, cache_dir, odometry_config, progress, seed)
     provenance = {"videos": [v.video_id for v in reference], "localizer": localizer, "index": loc.index_spec.name,
-                  "k": int(k), "seed": int(seed), "verify": bool(verify), "verify_config": asdict(vcfg),
+                  "k": int(k), "seed": int(seed), "verify": bool(verify), "odometry": bool(odometry),
+                  "verify_config": asdict(vcfg),
                   "verify_config_hash": config_hash(vcfg),
                   "cnn_params_hash": stable_hash(loc.store.extractor.params),
                   "sift_params_hash": stable_hash(geo_for_features.store.extractor.params),
@@ -623,7 +629,7 @@ class MapRunner:
 
     def __init__(self, smap: StoreMap, cache_dir: Path | None = None, seed: int = 0, progress: bool = False,
                  threads: int | None = None, verify: bool | None = None, verify_config: Path | None = None,
-                 k: int | None = None):
+                 k: int | None = None, odometry: bool = True):
         from .config import load_config
         from .features import EfficientNetLite0, FeatureStore
         from .localizers.retrieval import RetrievalLocalizer
@@ -661,6 +667,13 @@ class MapRunner:
         self.camera = smap.camera()
         self.ref_features = smap.local_features()
         self.pairs = smap.calibration_pairs()
+        self.odometry = visual_odometry_from_map(smap, cache_dir, progress, seed) if odometry else None
+        if odometry and self.odometry is None:
+            log.warning("store map %s has no odometry component: tracking without visual odometry "
+                        "(rebuild the map to add it)", where)
+        if self.odometry is None:  # as a run on the dataset with --no-odometry: no pair carries odometry
+            from dataclasses import replace
+            self.pairs = [(replace(m, odometry=None), v) for m, v in self.pairs]
         self.geometry = None
         if smap.verify:
             from .geometry.service import GeometricVerification
@@ -695,6 +708,9 @@ class MapRunner:
         meas = search(self.localizer, video, method.search)
         if self.geometry is not None:
             meas = self._verify(meas, video)
+        if self.odometry is not None and method.tracks:
+            from dataclasses import replace
+            meas = replace(meas, odometry=self.odometry.estimate(video, self.map.reference))
         ctx = self.context(config_path) if method.tracks else None
         return MapRunResult(video, meas, make_tracker(method.tracker, ctx).track(meas), self.map.reference)
 

@@ -13,8 +13,8 @@ from carttrack.trackers import StoreContext, make_tracker
 from carttrack.trackers.measurement_models import MeasurementModel
 from carttrack.trackers.motion import between_sigmas, reverse_penalty
 from carttrack.trackers.sequence import candidate_sequence, sequence_poses
-from carttrack.trackers.simulate import (calibration_pairs, make_store, simulate_measurements,
-                                         simulate_trajectory)
+from simulate import (calibration_pairs, make_store, simulate_measurements,
+                      simulate_trajectory)
 
 
 def straight_track(n=60, speed=0.6, fps=3.0):
@@ -32,6 +32,35 @@ def meas_from(t, cands_pos, cands_head, scores):
 def model(**kw):
     return MeasurementModel(**{"sigma_pos_m": 0.2, "sigma_heading_rad": math.radians(5), "inlier_logit": 2.0,
                                "power": 1.0, **kw})
+
+
+def test_sequence_follows_the_odometry_heading():
+    """A cart turning on the spot by 25 deg per frame; each frame has the true pose and
+    the same place facing the first frame's heading (no turn), each ranked first on
+    about half the frames. Blind, the random-walk heading prefers not turning; with the
+    measured heading change the path takes the turning candidates."""
+    from carttrack.odometry import Odometry
+    rng = np.random.default_rng(1)
+    n = 40
+    t = np.arange(n) / 3.0
+    head = np.radians(25.0) * np.arange(n)
+    cp = np.zeros((n, 2, 2))
+    ch = np.zeros((n, 2))
+    truth_rank = (rng.random(n) < 0.5).astype(int)
+    for i in range(n):
+        r = truth_rank[i]
+        ch[i, r], ch[i, 1 - r] = head[i], 0.0
+    meas = meas_from(t, cp, ch, np.tile([0.93, 0.92], (n, 1)))
+    terms = model(sigma_heading_rad=math.radians(10)).prepare(meas)
+    od = Odometry.empty(n)
+    dth = np.r_[np.nan, np.full(n - 1, np.radians(25.0))]
+    od = Odometry(dth, np.where(np.isnan(dth), np.nan, np.radians(0.5)), od.dpos_m, od.sigma_xy_m, od.dir_rad,
+                  od.sigma_dir_rad)
+    args = (terms, t, MotionConfig(), 0.05, -math.log(600 * 2 * math.pi))
+    blind = candidate_sequence(*args)
+    with_odo = candidate_sequence(*args, odometry=od)
+    assert (with_odo == truth_rank).mean() > 0.9
+    assert (blind == truth_rank).mean() < 0.75
 
 
 def test_sequence_prefers_a_consistent_run_over_confident_jumps():
@@ -117,7 +146,7 @@ def test_path_loglik_matches_per_frame_loglik():
 def test_min_inlier_prob_bounds_the_logistic():
     t, pos, head = straight_track(10)
     meas = meas_from(t, pos[:, None, :], head[:, None], np.full((10, 1), 0.5))  # far below the score centre
-    _, lout = model(inlier_logit=0.0, inlier_logit_slope=100.0).log_weights(meas)
+    _, lout = model(inlier_logit=0.0, inlier_logit_slope=100.0, min_inlier_prob=0.0).log_weights(meas)
     assert np.exp(lout).min() > 0.999  # unbounded: the frame is dismissed as an outlier
     logw, lout = MeasurementModel(inlier_logit=0.0, inlier_logit_slope=100.0, min_inlier_prob=0.1).log_weights(meas)
     np.testing.assert_allclose(np.exp(logw[:, 0]), 0.1, rtol=1e-9)
