@@ -23,7 +23,7 @@ from carttrack.cache import atomic_write_text, default_cache_dir
 from carttrack.data import load_dataset
 from carttrack.features import EfficientNetLite0
 from carttrack.localizers.registry import make_localizer
-from carttrack.localizers.retrieval import DEFAULT_INDEX
+from carttrack.localizers.retrieval import DEFAULT_INDEX, DEFAULT_RESCORE
 from carttrack.methods import TC_OPTION, Method, search
 from carttrack.metrics import implausible_speed_fraction
 from carttrack.protocol import evaluate_lovo, reference_for, store_context
@@ -156,8 +156,10 @@ def main(argv=None) -> int:
               f"unlabelled {','.join(map(str, ds.blind_ids))})\n"
               f"- machine: {machine()}\n- date: {started}\n"
               f"- localizer: 1-NN retrieval on EfficientNet-Lite0 global features (ONNX Runtime; the default "
-              f"`{DEFAULT_INDEX}` index; top-{args.k} candidates), geometrically verified (the default of `run` and "
-              "`evaluate`; `evaluation/geometry_benchmark.py` compares verification on and off); every tracker "
+              f"`{DEFAULT_INDEX}` index, its best {DEFAULT_RESCORE} candidates re-scored exactly; top-{args.k} candidates), "
+              "geometrically verified (the default of `run` and `evaluate`; `evaluation/geometry_benchmark.py` "
+              "compares verification on and off); the trackers with visual odometry between consecutive frames "
+              "(the default; `evaluation/odometry_tracking_benchmark.py` compares it on and off); every tracker "
               "consumes the same measurements of the same frames\n"
               f"- evaluation wall time (features cached): {t_eval:.0f} s\n\n")
     out_dir = args.out / f"benchmark_artifacts{suffix}"

@@ -189,6 +189,28 @@ def test_map_run_equals_dataset_run(store, tmp_path, tracker):
     np.testing.assert_array_equal(a.trajectory.heading_rad, b.trajectory.heading_rad)
 
 
+def test_map_run_without_odometry_equals_dataset_run_without(store):
+    """--no-odometry against a map drops the pairs' odometry too: the dataset's --no-odometry run,
+    while with odometry on the map estimates the same query odometry as the dataset run."""
+    from carttrack.data import load_dataset
+    from carttrack.frames import load_frames
+    from carttrack.run import run_video
+    from carttrack.storemap import MapRunner, StoreMap
+    ds = load_dataset(store["ds"])
+    a = run_video(ds, 3, "cnn", "smoother", 10, store["cache"], odometry=False)
+    runner = MapRunner(StoreMap.load(store["map"]), store["cache"], odometry=False)
+    assert runner.odometry is None and all(m.odometry is None for m, _ in runner.pairs)
+    b = runner.run(load_frames(store["frames"]), "smoother")
+    assert b.measurements.odometry is None
+    np.testing.assert_array_equal(a.trajectory.pos_m, b.trajectory.pos_m)
+    np.testing.assert_array_equal(a.trajectory.heading_rad, b.trajectory.heading_rad)
+    on = MapRunner(StoreMap.load(store["map"]), store["cache"]).run(load_frames(store["frames"]), "smoother")
+    ref = run_video(ds, 3, "cnn", "smoother", 10, store["cache"])  # odometry on (the default)
+    assert on.measurements.odometry is not None and ref.measurements.odometry is not None
+    np.testing.assert_array_equal(on.measurements.odometry.dtheta_rad, ref.measurements.odometry.dtheta_rad)
+    np.testing.assert_array_equal(on.measurements.odometry.dir_rad, ref.measurements.odometry.dir_rad)
+
+
 def test_cli_run_map_frames_same_file_as_dataset_run(store, tmp_path, capsys):
     common = ["--cache", str(store["cache"]), "--no-progress"]
     a, b, c = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "c.csv"
