@@ -26,16 +26,6 @@ def _video_id(s: str) -> int:
     return v
 
 
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def _common(p: argparse.ArgumentParser, data: bool = True) -> None:
     if data:
         p.add_argument("--data", type=Path, default=None,
@@ -84,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--localizer", choices=LOCALIZER_NAMES, default="cnn")
     p.add_argument("--tracker", choices=TRACKER_OPTIONS, default=_default_tracker(TRACKER_NAMES),
                    help="a tracker, or tc: the paper's 4 m temporal-constraint search, untracked")
-    p.add_argument("--k", type=_positive_int, default=None, help="candidates per frame (default 10; with --map: "
+    p.add_argument("--k", type=cli_maps.positive_int, default=None, help="candidates per frame (default 10; with --map: "
                    "the map's)")
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML (default: configs/TRACKER.toml)")
     p.add_argument("--plot", type=Path, default=None, help="also draw the trajectory to this PNG "
@@ -102,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trackers", default=",".join(TRACKER_OPTIONS),
                    help=f"comma-separated, from {','.join(TRACKER_OPTIONS)} (default: all)")
     p.add_argument("--videos", default=None, help="comma-separated test videos (default: every labelled video)")
-    p.add_argument("--k", type=_positive_int, default=10)
+    p.add_argument("--k", type=cli_maps.positive_int, default=10)
     p.add_argument("--config-dir", type=Path, default=None, help="folder of TRACKER.toml configs")
     p.add_argument("--no-plots", action="store_true")
     _verify_args(p, compare=True)

@@ -10,7 +10,8 @@ from pathlib import Path
 from .errors import CarttrackError
 
 
-def _positive_int(s: str) -> int:
+def positive_int(s: str) -> int:
+    """argparse type of a count option (--k, --every, --workers): an integer >= 1."""
     try:
         v = int(s)
     except ValueError:
@@ -27,7 +28,7 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=Path, default=None, metavar="PATH",
                    help="new footage (with --map): a folder of frames (times from EgoCart names or a times.csv "
                         "with name,t) or a video file")
-    p.add_argument("--every", type=_positive_int, default=None, help="keep every N-th frame of --frames (default 1)")
+    p.add_argument("--every", type=positive_int, default=None, help="keep every N-th frame of --frames (default 1)")
     add_format(p)
 
 
@@ -45,7 +46,7 @@ def add_parsers(sub, common, verify_args, tracker_names, default_tracker) -> Non
                    "labelled video of the dataset)")
     b.add_argument("--localizer", choices=("cnn",), default="cnn", help="retrieval localizer of the map (cnn)")
     b.add_argument("--index", default=None, help="index storage (an IndexSpec name, default sq6)")
-    b.add_argument("--k", type=_positive_int, default=10, help="candidates per frame (default 10)")
+    b.add_argument("--k", type=positive_int, default=10, help="candidates per frame (default 10)")
     verify_args(b)
     common(b)
     i = msub.add_parser("info", help="check a store map and describe it")
@@ -57,15 +58,15 @@ def add_parsers(sub, common, verify_args, tracker_names, default_tracker) -> Non
     p.add_argument("--map", type=Path, required=True, metavar="STORE.ctmap")
     p.add_argument("--out-dir", type=Path, required=True, help="folder for <id>.csv (or .tum) and summary.csv")
     p.add_argument("--address", default=None, help="join this Ray cluster (default: start a local Ray for the batch)")
-    p.add_argument("--workers", type=_positive_int, default=None,
+    p.add_argument("--workers", type=positive_int, default=None,
                    help="Ray actors, each holding the map (default: the CPU count)")
-    p.add_argument("--threads", type=_positive_int, default=None,
+    p.add_argument("--threads", type=positive_int, default=None,
                    help="CPU threads per worker (default: CPUs / workers locally, 1 on a cluster)")
     p.add_argument("--in-process", action="store_true", help="run the videos one after another in this process "
                    "(no Ray)")
     p.add_argument("--tracker", choices=[t for t in tracker_names], default=default_tracker)
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML")
-    p.add_argument("--every", type=_positive_int, default=1, help="keep every N-th frame of each video (default 1)")
+    p.add_argument("--every", type=positive_int, default=1, help="keep every N-th frame of each video (default 1)")
     add_format(p, "per-video trajectory")
     common(p, data=False)
 
