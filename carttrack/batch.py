@@ -216,7 +216,8 @@ class BatchWorker:
 
     def __init__(self, map_path: str, out_dir: str, settings: Settings, cache_dir: str | None = None,
                  threads: int | None = None):
-        from .storemap import MapRunner, StoreMap
+        from .maprun import MapRunner
+        from .storemap import StoreMap
         set_threads(threads)
         t0 = time.perf_counter()
         self.map = StoreMap.load(map_path)
@@ -240,7 +241,7 @@ class BatchWorker:
         try:
             from .frames import load_frames
             from .io import write_trajectory_as
-            from .storemap import plausibility
+            from .maprun import plausibility
             s = self.settings
             video = load_frames(item.frames, s.every, self.runner.cache_dir)
             row["n_frames"] = len(video)

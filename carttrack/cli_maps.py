@@ -115,7 +115,7 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
     from .cache import default_cache_dir
     from .methods import Method, calibration_note
     from .io import write_trajectory_as
-    from .storemap import MapRunner, plausibility
+    from .maprun import MapRunner, plausibility
     if args.every is not None and args.frames is None:
         raise CarttrackError("--every applies to --frames only")
     if args.map is None:

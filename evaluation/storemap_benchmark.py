@@ -72,7 +72,8 @@ def main(argv=None) -> int:
     from carttrack.cache import default_cache_dir
     from carttrack.data import load_dataset
     from carttrack.io import read_trajectory
-    from carttrack.storemap import MapRunner, StoreMap, build_store_map
+    from carttrack.maprun import MapRunner
+    from carttrack.storemap import StoreMap, build_store_map
     cache = args.cache or default_cache_dir()
     args.work.mkdir(parents=True, exist_ok=True)
     start = datetime.datetime.now().isoformat(timespec="seconds")

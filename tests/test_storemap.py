@@ -178,7 +178,8 @@ def test_map_run_equals_dataset_run(store, tmp_path, tracker):
     from carttrack.data import load_dataset
     from carttrack.frames import load_frames
     from carttrack.run import run_video
-    from carttrack.storemap import MapRunner, StoreMap
+    from carttrack.maprun import MapRunner
+    from carttrack.storemap import StoreMap
     ds = load_dataset(store["ds"])
     a = run_video(ds, 3, "cnn", tracker, 10, store["cache"])
     runner = MapRunner(StoreMap.load(store["map"]), store["cache"])
@@ -195,7 +196,8 @@ def test_map_run_without_odometry_equals_dataset_run_without(store):
     from carttrack.data import load_dataset
     from carttrack.frames import load_frames
     from carttrack.run import run_video
-    from carttrack.storemap import MapRunner, StoreMap
+    from carttrack.maprun import MapRunner
+    from carttrack.storemap import StoreMap
     ds = load_dataset(store["ds"])
     a = run_video(ds, 3, "cnn", "smoother", 10, store["cache"], odometry=False)
     runner = MapRunner(StoreMap.load(store["map"]), store["cache"], odometry=False)
