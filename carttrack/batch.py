@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .cache import atomic_write_text, file_sha256, stable_hash
-from .data import csv_rows, short_repr
+from .data import csv_records, short_repr
 from .errors import CarttrackError, DataError
 
 log = logging.getLogger(__name__)
@@ -83,19 +83,12 @@ def read_manifest(path: str | Path) -> list[Item]:
     """The rows of a batch manifest (see the module doc); strict."""
     from .frames import id_problem
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise DataError(path, "manifest does not exist") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, f"cannot read manifest: {e}") from None
+    if not path.exists():
+        raise DataError(path, "manifest does not exist")
     header = None
     items: list[Item] = []
     seen: dict[str, int] = {}
-    for lineno, row in csv_rows(path, text.splitlines()):
-        fields = [f.strip() for f in row]
-        if not fields or all(f == "" for f in fields):
-            continue
+    for lineno, fields in csv_records(path, "manifest"):
         if header is None:
             header = fields
             unknown = [c for c in header if c not in ("id", "frames", "truth")]

@@ -152,14 +152,7 @@ def _read_list(path: Path) -> tuple[str, list[_Row]]:
     """Read one list CSV; returns its kind ('blind', '3dof', '6dof') and rows."""
     kind = None
     rows: list[_Row] = []
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # a UTF-8 BOM is not part of the first name
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, f"cannot read list: {e}") from None
-    for lineno, fields in csv_rows(path, text.splitlines()):
-        fields = [f.strip() for f in fields]
-        if not fields or all(f == "" for f in fields):
-            continue
+    for lineno, fields in csv_records(path, "list"):
         n = len(fields)
         this = {1: "blind", 5: "3dof", 6: "3dof", 8: "6dof"}.get(n)
         if this is None:
@@ -246,6 +239,22 @@ def csv_rows(path: Path, lines):
     """``(line number, fields)`` of CSV lines (see :func:`reader_rows`)."""
     counter = LineCounter(lines)
     return reader_rows(path, csv.reader(counter), counter)
+
+
+def csv_records(path: Path, what: str = "file"):
+    """``(line number, stripped fields)`` of a UTF-8 CSV file, blank rows left out.
+
+    A BOM is not part of the first field; an unreadable file is a :class:`DataError`
+    saying ``cannot read <what>``.
+    """
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(path, f"cannot read {what}: {e}") from None
+    for lineno, fields in csv_rows(path, text.splitlines()):
+        fields = [f.strip() for f in fields]
+        if fields and any(f != "" for f in fields):
+            yield lineno, fields
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

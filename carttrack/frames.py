@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import FRAME_RATE_HZ, Video, csv_rows, name_problem, parse_name, short_repr
+from .data import FRAME_RATE_HZ, Video, csv_records, name_problem, parse_name, short_repr
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -119,17 +119,10 @@ def _folder(folder: Path, every: int, video_id: int) -> FrameVideo:
 
 
 def _read_times(path: Path, images: set[str]) -> tuple[list[str], np.ndarray]:
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, f"cannot read: {e}") from None
     names, times = [], []
     seen: dict[str, int] = {}
     header = None
-    for lineno, row in csv_rows(path, text.splitlines()):
-        fields = [f.strip() for f in row]
-        if not fields or all(f == "" for f in fields):
-            continue
+    for lineno, fields in csv_records(path):
         if header is None:
             header = fields
             if header != ["name", "t"]:
