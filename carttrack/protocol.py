@@ -191,11 +191,16 @@ def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k:
     whole reference set, as the query's measurements will be. With ``odometry`` (a
     :class:`carttrack.geometry.odometry.VisualOdometry`) each pair carries its visual
     odometry, estimated against the other reference videos (as the query's is against
-    the reference set), so calibration sees what the query will see."""
+    the reference set), so calibration sees what the query will see.
+
+    With a ``cache_dir`` the pairs' localizations are kept on disk
+    (:class:`FoldLocalizer` with ``persist``: keyed by the localizer's source, K and the
+    images and labels of the pair's videos), so a later run against the same references
+    reads them instead of searching every reference video again."""
     pairs = []
     if len(reference) < 2:
         return pairs
-    folds = FoldLocalizer(cache_dir, k, seed, progress)
+    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=cache_dir is not None)
     for r in reference:
         others = [o for o in reference if o is not r]
         meas = folds.localize(localizer_name, r, others).measurements
@@ -215,7 +220,7 @@ def store_context(localizer_name: str, reference: list[Video], cache_dir, k: int
     return StoreContext(np.concatenate([v.pos_m for v in reference]),
                         np.concatenate([v.heading_rad for v in reference]),
                         calibration_pairs(localizer_name, reference, cache_dir, k, seed, progress, geometry, odometry)
-                        if calibrate else [], config_path, seed)
+                        if calibrate else [], config_path, seed, cache_dir)
 
 
 def make_odometry(cache_dir, config_path: Path | None = None, progress: bool = False, seed: int = 0):

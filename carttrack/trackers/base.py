@@ -27,6 +27,7 @@ class StoreContext:
     calibration: list[tuple[Measurements, Video]] = field(default_factory=list)
     config_path: Path | None = None  # overrides the tracker's default config file
     seed: int = 0
+    cache_dir: Path | None = None    # keeps the measurement model's fit on disk (None: fitted in every process)
 
 
 class Tracker(Protocol):

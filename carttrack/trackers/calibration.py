@@ -29,17 +29,22 @@ tracking choice, not a per-frame property) are not fitted.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
+import json
 import logging
 from collections import OrderedDict
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import minimize
 
 from ..angles import wrap_rad
+from ..cache import atomic_write_text, stable_hash
 from ..config import MeasurementConfig
 from ..measurement import Measurements
+from . import measurement_models
 from .measurement_models import (LOG2PI, N_LOGIT_FEATURES, MeasurementModel, _log_sigmoid, _log_softmax,
                                  candidate_classes, candidate_logit_features, inlier_features)
 
@@ -183,9 +188,11 @@ BETA_BOUNDS = [(0.0, 5.0), (-5.0, 5.0)]
 
 
 def fit_measurement_model(pairs: list[tuple[Measurements, object]], cfg: MeasurementConfig,
-                          area_m2: float) -> MeasurementModel:
+                          area_m2: float, cache_dir: Path | None = None) -> MeasurementModel:
     """The measurement model for a store: fitted from ``pairs`` when there are any and
-    ``cfg.calibrate`` is set, else the config's defaults."""
+    ``cfg.calibrate`` is set, else the config's defaults. With ``cache_dir`` a fit is
+    kept on disk (:func:`_fit_path`: keyed by the pairs' content, the config, the area,
+    the fitting code and scipy's version) and read back by later runs."""
     base = MeasurementModel.from_config(cfg, area_m2)
     if not cfg.calibrate or not pairs:
         return base.with_(info={"calibrated": False, "reason": "no calibration data" if cfg.calibrate
@@ -194,11 +201,55 @@ def fit_measurement_model(pairs: list[tuple[Measurements, object]], cfg: Measure
     if key in _CACHE:  # the same store and config (e.g. several trackers of one fold): same fit
         _CACHE.move_to_end(key)
         return _CACHE[key]
-    model = _fit(pairs, cfg, base)
+    path = _fit_path(cache_dir, key)
+    model = _read_fit(path)
+    if model is None:
+        model = _fit(pairs, cfg, base)
+        if path is not None:
+            atomic_write_text(path, json.dumps({"params": model.params(), "info": model.info}, default=_plain))
     _CACHE[key] = model
     if len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
     return model
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """Digest of the fitting code (this module and the model's): a changed fit or model
+    never reads an older fit back."""
+    h = hashlib.sha256()
+    for mod in (__file__, measurement_models.__file__):
+        h.update(Path(mod).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _fit_path(cache_dir: Path | None, key: str) -> Path | None:
+    if cache_dir is None:
+        return None
+    import scipy
+    name = stable_hash({"data": key, "code": _code_digest(), "scipy": scipy.__version__, "numpy": np.__version__,
+                        "v": 1})
+    return Path(cache_dir) / "models" / "measurement" / f"fit-{name}.json"
+
+
+def _plain(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def _read_fit(path: Path | None) -> MeasurementModel | None:
+    """A fit written by :func:`fit_measurement_model`, or None (absent or unreadable)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        return MeasurementModel(**d["params"], info=d["info"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        log.warning("unreadable measurement-model fit %s (%s): refitting", path, e)
+        return None
 
 
 def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementModel:

@@ -27,7 +27,7 @@ def build_model(context, cfg: MeasurementConfig, map_prior: MapPrior) -> Measure
     area = map_prior.area_m2
     if map_prior.is_flat and context is not None and context.ref_pos_m is not None and len(context.ref_pos_m):
         area = MapPrior.from_poses(context.ref_pos_m).area_m2  # floor density from the store even without the prior
-    return fit_measurement_model(pairs, cfg, area)
+    return fit_measurement_model(pairs, cfg, area, getattr(context, "cache_dir", None))
 
 
 def measurement_bounds(meas: Measurements, margin_m: float = 5.0) -> np.ndarray:

@@ -1,0 +1,74 @@
+"""Speed work of issue 17 (second part): what `run` no longer recomputes per process.
+
+The calibration pairs' localizations and the measurement model's fit are kept on disk,
+keyed by their inputs, and read back equal to a fresh computation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import carttrack.protocol as protocol
+import carttrack.trackers.calibration as calibration
+from carttrack.config import MeasurementConfig
+from carttrack.trackers.calibration import fit_measurement_model
+from simulate import calibration_pairs as sim_pairs
+from simulate import make_store
+
+
+@pytest.fixture
+def pairs():
+    return sim_pairs(make_store(), np.random.default_rng(5), n_videos=2, n_frames=200)
+
+
+def test_measurement_model_fit_is_cached_on_disk_and_read_back_equal(pairs, tmp_path, monkeypatch):
+    cfg = MeasurementConfig()
+    calibration._CACHE.clear()
+    fresh = fit_measurement_model(pairs, cfg, 500.0, tmp_path)
+    assert fresh.calibrated
+    (entry,) = (tmp_path / "models" / "measurement").glob("fit-*.json")
+    calibration._CACHE.clear()
+    monkeypatch.setattr(calibration, "_fit", lambda *a, **k: pytest.fail("refitted despite the cache entry"))
+    back = fit_measurement_model(pairs, cfg, 500.0, tmp_path)
+    assert back.params() == fresh.params() and back.info == json.loads(json.dumps(fresh.info))
+    # other inputs: another entry (a changed config, area or pair is refitted)
+    monkeypatch.undo()
+    calibration._CACHE.clear()
+    fit_measurement_model(pairs, MeasurementConfig(likelihood_power=0.5), 500.0, tmp_path)
+    fit_measurement_model(pairs, cfg, 900.0, tmp_path)
+    assert len(list((tmp_path / "models" / "measurement").glob("fit-*.json"))) == 3
+    # an unreadable entry is refitted (and rewritten), not an error
+    calibration._CACHE.clear()
+    entry.write_text("{not json")
+    again = fit_measurement_model(pairs, cfg, 500.0, tmp_path)
+    assert again.params() == fresh.params() and json.loads(entry.read_text())["params"] == fresh.params()
+    # no cache folder: nothing written, same fit
+    calibration._CACHE.clear()
+    assert fit_measurement_model(pairs, cfg, 500.0, None).params() == fresh.params()
+
+
+def test_calibration_pairs_are_read_back_from_the_cache_without_a_search(tiny_dataset, tmp_path, monkeypatch):
+    from carttrack.data import load_dataset
+    from carttrack.features import FeatureStore
+    from carttrack.localizers.retrieval import RetrievalLocalizer
+    from conftest import FakeExtractor
+
+    cache = tmp_path / "cache"
+    monkeypatch.setattr(protocol, "make_localizer",
+                        lambda name, cache_dir, k=10, **kw: RetrievalLocalizer(FeatureStore(FakeExtractor(), cache_dir),
+                                                                               k=k, index="exact"))
+    ds = load_dataset(tiny_dataset)
+    refs = [ds.video(v) for v in ds.labelled_ids]
+    first = protocol.calibration_pairs("cnn", refs, cache, 3)
+    assert len(list((cache / "measurements").glob("cnn-*/*-nn.npz"))) == len(refs)
+    monkeypatch.setattr(protocol, "search", lambda *a, **k: pytest.fail("searched despite the cache entries"))
+    second = protocol.calibration_pairs("cnn", refs, cache, 3)
+    assert [v.video_id for _, v in second] == [v.video_id for _, v in first]
+    for (a, _), (b, _) in zip(first, second):
+        assert a.names == b.names and a.source == b.source
+        for f in ("t_s", "pos_m", "heading_rad", "score", "valid", "ref_index"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+    # without a cache folder nothing is persisted: the search runs
+    with pytest.raises(pytest.fail.Exception, match="searched"):
+        protocol.calibration_pairs("cnn", refs, None, 3)
