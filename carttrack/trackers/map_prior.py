@@ -73,12 +73,23 @@ class MapPrior:
         xy = np.asarray(xy, float)
         pad = self._padded()
         nx, ny = self.logp.shape
-        ij = np.floor((xy - self.origin_m) / self.cell_m)
-        # outside the grid (and NaN: fmax/fmin drop it) -> the border cell of the padded grid, log(floor)
-        np.fmax(ij, -1.0, out=ij)
-        np.fmin(ij, (nx, ny), out=ij)
-        ij = ij.astype(np.int64)
-        return pad[ij[..., 0] + 1, ij[..., 1] + 1]
+        # per coordinate (a (P, 2) array broadcast against a (2,) one runs numpy's inner loop
+        # P times over 2 elements: several times slower than two 1-D passes)
+        flat = None
+        for d, n_cells in ((0, nx), (1, ny)):
+            c = np.array(xy[..., d])  # a copy (also of a single position's 0-d coordinate)
+            c -= self.origin_m[d]
+            c /= self.cell_m
+            np.floor(c, out=c)
+            # outside the grid (and NaN: fmax/fmin drop it) -> the border cell of the padded grid, log(floor)
+            np.fmax(c, -1.0, out=c)
+            np.fmin(c, float(n_cells), out=c)
+            c += 1.0
+            if flat is None:
+                flat = c * (ny + 2.0)  # the padded grid's flat index: small integers, exact in float
+            else:
+                flat += c
+        return pad.ravel().take(flat.astype(np.intp))
 
     def _padded(self) -> np.ndarray:
         """logp with a one-cell border of log_floor (cached)."""

@@ -336,9 +336,12 @@ class FrameTerms:
         if self.isotropic:
             w, o = self._loglik_coefficients(i)
             f = np.empty((len(xy), 6))
-            d = f[:, :2]
-            np.subtract(xy, o, out=d)
-            np.einsum("pd,pd->p", d, d, out=f[:, 2])
+            dx, dy, r2 = f[:, 0], f[:, 1], f[:, 2]
+            # per coordinate: (P, 2) arrays broadcast against (2,) ones are several times slower
+            np.subtract(xy[:, 0], o[0], out=dx)
+            np.subtract(xy[:, 1], o[1], out=dy)
+            np.multiply(dx, dx, out=r2)
+            r2 += dy * dy
             f[:, 3] = 1.0
             np.cos(heading, out=f[:, 4])
             np.sin(heading, out=f[:, 5])

@@ -251,24 +251,38 @@ class _Factors:
     def motion_graph(self, est: np.ndarray | None = None, gate: bool = True) -> gtsam.NonlinearFactorGraph:
         """The between factors of the whole sequence (means from ``est``'s local speeds
         with ``smoother.speed_mean``) and its odometry factors (those that pass the gate
-        at ``est`` when ``gate``; all of them without an estimate or gate). The graph of
-        zero-mean factors without odometry is built once."""
+        at ``est`` when ``gate``; all of them without an estimate or gate). The factors
+        are built once per set of speeds (:meth:`_motion_factors`: the fixed speeds of
+        :meth:`speeds_from` give one set for every start and round), and without
+        odometry the graph itself (it then does not depend on ``est``)."""
         speeds = self.speeds(est)
-        blind = not self.has_odometry and not speeds.any()
-        if blind:
-            g = getattr(self, "_motion", None)
-            if g is not None:
-                return g
+        between, odometry = self._motion_factors(speeds)
+        if not self.has_odometry:
+            g = self.__dict__.get("_motion")
+            if g is not None and g[0] is between:
+                return g[1]
         g = gtsam.NonlinearFactorGraph()
         for i in range(1, len(self.dts)):
-            g.add(self.between(i, float(speeds[i])))
+            g.add(between[i - 1])
             if self.steps[i] is not None and (est is None or not gate or self.consistent(i, est)):
-                f = self.odometry(i, float(speeds[i]))
+                f = odometry[i]
                 if f is not None:
                     g.add(f)
-        if blind:
-            self._motion = g
+        if not self.has_odometry:
+            self._motion = (between, g)
         return g
+
+    def _motion_factors(self, speeds: np.ndarray) -> tuple[list, dict]:
+        """The between factors (step 1 .. N-1) and the odometry factors by step (None where
+        a step has nothing) for these speeds; the last set is kept (gtsam factors are
+        immutable and shared by the graphs that hold them)."""
+        got = self.__dict__.get("_motion_factor_set")
+        if got is not None and np.array_equal(got[0], speeds):
+            return got[1], got[2]
+        between = [self.between(i, float(speeds[i])) for i in range(1, len(self.dts))]
+        odometry = {i: self.odometry(i, float(speeds[i])) for i in range(1, len(self.dts)) if self.steps[i] is not None}
+        self._motion_factor_set = (np.array(speeds, copy=True), between, odometry)
+        return between, odometry
 
     def weak(self, i: int, pose: np.ndarray):
         return gtsam.PriorFactorPose2(i, gtsam.Pose2(float(pose[0]), float(pose[1]), float(pose[2])), self._weak)
