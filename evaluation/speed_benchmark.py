@@ -20,7 +20,7 @@ Sections (``--sections``, any subset, in this order):
 * ``geometry``: SIFT per image, verification of K candidates per frame and visual odometry per
   frame pair, each with one BLAS thread (default) and threaded BLAS, interleaved rounds.
 * ``run``: end to end ``carttrack run VIDEO`` (default 4: the video whose features are
-  *not* cached, against cached reference features), ``--no-verify``, under ``/usr/bin/time -v``:
+  *not* cached, against cached reference features), ``--no-verify --no-odometry``, under ``/usr/bin/time -v``:
   frames/s and peak memory.
 * ``run-all``: the same with everything ``run`` does by default (the query's SIFT and the
   verification of its candidates), the references' local features, camera and verified
@@ -562,13 +562,16 @@ def timed_run(args_list: list[str], cache: Path) -> dict:
             "cmd": " ".join(["carttrack", "run", *args_list, "--cache", str(cache), "--no-progress"])}
 
 
-def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False) -> None:
+def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False,
+                    tracker: str = "smoother") -> None:
     """A cache holding only what derives from the reference videos: their features and
-    the exported model (copied from ``cache``), and the default index's PCA of the
+    the exported model (copied from ``cache``), the default index's PCA of the
     reference set and of each leave-one-out subset (the calibration pairs' indexes),
-    fitted here on the references alone. With ``geometry`` also the references' local
-    features (linked from ``cache``), the camera calibrated on them and the verified
-    calibration pairs (computed here). The query video is new to it."""
+    the calibration pairs' localizations and the measurement model fitted on them
+    (``tracker``'s), all computed here on the references alone. With ``geometry`` also
+    the references' local features (linked from ``cache``), the camera calibrated on
+    them, the odometry sigmas, and the pairs verified and with their odometry (as
+    ``run`` with everything on uses them). The query video is new to it."""
     ex = EfficientNetLite0(cache_dir=cache)
     ex.session()  # export once into the source cache if needed
     src = FeatureStore(ex, cache)
@@ -584,9 +587,11 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     feats = {r.video_id: dst.video_features(r) for r in refs}
     for subset in [refs] + [[o for o in refs if o is not r] for r in refs]:
         build_index(subset, [feats[o.video_id] for o in subset], DEFAULT_INDEX, cache_dir=dest)
+    from carttrack.protocol import make_geometry, make_odometry, store_context
+    from carttrack.trackers import make_tracker
+    geo = vo = None
     if geometry:
         from carttrack.geometry.local_features import LocalFeatureStore, SiftExtractor
-        from carttrack.protocol import calibration_pairs, make_geometry
         geo = make_geometry(dest)
         src_lf = LocalFeatureStore(SiftExtractor(geo.cfg.local_features), cache)
         dst_lf = geo.store
@@ -595,7 +600,10 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
             src_lf.video_features(r)  # computed into the shared cache if missing
             name = f"{src_lf.key(r.image_paths, r.names)}.npz"
             (dst_lf.folder() / name).symlink_to(src_lf.folder() / name)
-        calibration_pairs("cnn", refs, dest, 10, geometry=geo)  # camera + verified pairs, cached in dest
+        vo = make_odometry(dest)
+    # the calibration pairs (camera, verification, odometry sigmas with geometry), cached in dest,
+    # and the tracker's measurement model fitted on them (cached in dest)
+    make_tracker(tracker, store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo))
 
 
 def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
@@ -606,11 +614,11 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     try:
         if not first:
             t0 = time.perf_counter()
-            reference_cache(ds, cache, video_id, tmp, geometry)
+            reference_cache(ds, cache, video_id, tmp, geometry, tracker)
             prep_s = time.perf_counter() - t0
         args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
         if not geometry:
-            args.append("--no-verify")
+            args += ["--no-verify", "--no-odometry"]
         r = timed_run(args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -618,20 +626,24 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     cmd = re.sub(r"/tmp/carttrack_\w+", "/tmp/TMP", r["cmd"])
     if first:
         what = (f"First run from an empty cache: the ONNX export, the features of all {n_ref + n} frames "
-                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`, `--no-verify`.")
+                f"({n_ref} reference + {n} query), calibration pairs, tracker `{tracker}`, "
+                "`--no-verify --no-odometry` (without the geometry).")
         target = f"{r['wall_s'] / 60:.2f} min (target <= 2 min: {'ok' if r['wall_s'] <= 120 else 'MISSED'})"
     elif geometry:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their CNN and local "
-                "features, the camera calibrated on them, the verified calibration pairs (prepared in "
+                "features, the camera and the odometry sigmas calibrated on them, the calibration pairs' "
+                "localizations, verified, and the measurement model fitted on them (prepared in "
                 f"{prep_s:.0f} s, not counted), the cached ONNX model); everything `run` does by default: "
-                f"the query's CNN features and SIFT, verification of its candidates, tracker `{tracker}`. "
-                "Visual odometry is not part of `run` on this branch.")
+                f"the query's CNN features and SIFT, verification of its candidates, visual odometry of the query "
+                f"and of the calibration pairs, tracker `{tracker}`.")
         fps = n / r["wall_s"]
         target = f"{fps:.1f} frames/s (target >= 40: {'ok' if fps >= 40 else 'MISSED'})"
     else:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their features, "
-                f"the default index's PCA of the reference set and of its leave-one-out subsets, all fitted on "
-                f"the references alone) and the cached ONNX model; tracker `{tracker}`, `--no-verify`.")
+                f"the default index's PCA of the reference set and of its leave-one-out subsets, the calibration "
+                f"pairs' localizations and the measurement model fitted on them, all computed on the references "
+                f"alone (prepared in {prep_s:.0f} s, not counted)) and the cached ONNX model; tracker `{tracker}`, "
+                "`--no-verify --no-odometry`.")
         fps = n / r["wall_s"]
         target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
     return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"

@@ -255,3 +255,21 @@ def test_every_key_of_odometry_toml_is_there_and_commented():
     for ln in lines:
         if "=" in ln and not ln.lstrip().startswith("#"):
             assert "#" in ln, f"odometry.toml: key without a comment: {ln!r}"
+
+
+def test_steps_are_cached_on_disk_and_read_back_without_matching(scene, calibrated, monkeypatch):
+    """Issue 17: a later process reads a video's steps from CACHE/odometry/steps (keyed by
+    its images, times, config, camera and sigmas) instead of matching its frame pairs again."""
+    _, ref, query = scene
+    _, st, cache = calibrated
+    assert list((cache / "odometry" / "steps").glob("*.npz"))
+    vo = VisualOdometry(small_config(), cache)
+    monkeypatch.setattr(VisualOdometry, "_compute_steps", lambda *a: pytest.fail("matched again"))
+    back = vo.steps(query, ref)
+    for f in ("kind", "reason", "matches", "inliers", "dt_s", "dtheta_rad", "dir_rad", "sigma_theta_rad",
+              "sigma_dir_rad"):
+        assert np.array_equal(getattr(st, f), getattr(back, f), equal_nan=True), f
+        assert getattr(st, f).dtype == getattr(back, f).dtype, f
+    # another config (other sigmas) is another entry: computed, not read
+    with pytest.raises(pytest.fail.Exception, match="matched again"):
+        VisualOdometry(small_config(coverage=0.9), cache).steps(query, ref)

@@ -42,17 +42,19 @@ camera and the reference set; written atomically).
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import logging
 import time
 from collections import Counter, defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
 from ..angles import wrap_rad
-from ..cache import atomic_write_text, stable_hash
+from ..cache import atomic_save_npz, atomic_write_text, load_npz, stable_hash
 from ..config import OdometryConfig, VerifySection, load_config
 from ..odometry import Odometry
 from .calibrate import calibrate_camera
@@ -172,6 +174,32 @@ class OdometrySteps:
         why = ", ".join(f"{REASONS[c]} {m}" for c, m in sorted(r.items()))
         return (f"{len(self)} steps: {k.get(FULL, 0)} full, {k.get(ROTATION, 0)} rotation-only "
                 f"({int(np.sum(self.reason == R_STATIC))} standing), {k.get(EMPTY, 0)} empty ({why})")
+
+
+STEPS_VERSION = 1  # of the steps' cache entries (cache_dir/odometry/steps)
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """Digest of the code the steps come from (this module, the two-view geometry, the
+    camera and the local features): changed code never reads older steps back."""
+    from . import camera, local_features, verification
+    h = hashlib.sha256()
+    for mod in (__file__, camera.__file__, local_features.__file__, verification.__file__):
+        h.update(Path(mod).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _read_steps(path: Path | None) -> OdometrySteps | None:
+    """Steps written by :meth:`VisualOdometry.steps`, or None (absent or unreadable)."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        z = load_npz(path)
+        return OdometrySteps(**{f.name: z[f.name] for f in fields(OdometrySteps)})
+    except (OSError, ValueError, KeyError) as e:
+        log.warning("unreadable odometry steps %s (%s): recomputing", path, e)
+        return None
 
 
 class VisualOdometry:
@@ -379,6 +407,35 @@ class VisualOdometry:
                 int(fs.offsets[-1]), self._set_key(reference), id(cal), camera)
         if memo in self._steps:
             return self._steps[memo]
+        path = self._steps_path(video, camera, cal)
+        out = _read_steps(path)
+        if out is None:
+            out = self._compute_steps(video, fs, camera, cal)
+            if path is not None:
+                atomic_save_npz(path, **asdict(out))
+        log.info("visual odometry of video %s: %s", getattr(video, "video_id", "?"), out.summary())
+        self._steps[memo] = out
+        return out
+
+    def _steps_path(self, video, camera: PinholeCamera, cal: "OdometryCalibration") -> Path | None:
+        """Where the steps of ``video`` are kept (``cache_dir/odometry/steps``), keyed by
+        its images (content) and times, the config, the camera, the calibrated sigmas,
+        the seed, OpenCV's version and this package's two-view code; None without a cache."""
+        if self.cache_dir is None:
+            return None
+        import cv2
+        key = stable_hash({"v": STEPS_VERSION, "cfg": asdict(self.cfg), "features": self.store.extractor.params,
+                           "images": self.store.key(video.image_paths, video.names),
+                           "t_s": stable_hash(np.asarray(video.t_s, float).tolist()),
+                           "camera": [camera.focal_px, list(camera.principal_px), camera.yaw_sign,
+                                      camera.lateral_sign, list(camera.size_wh)],
+                           "calibration": cal.to_json(), "seed": self.seed, "cv2": cv2.__version__,
+                           "code": _code_digest()})
+        return self.cache_dir / "odometry" / "steps" / f"{key}.npz"
+
+    def _compute_steps(self, video, fs: LocalFeatureSet, camera: PinholeCamera,
+                       cal: "OdometryCalibration") -> OdometrySteps:
+        n = len(video)
         pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)]) if n >= 2 else np.zeros((0, 2), int)
         matches, inliers, dt, kind, reason, dth, dirr = self._evaluate(fs, np.asarray(video.t_s, float), pairs, camera)
 
@@ -393,8 +450,6 @@ class VisualOdometry:
                             np.where(has, dth, np.nan), np.where(full, dirr, np.nan),
                             np.where(full, cal.theta(sideways(dirr)), np.where(has, cal.theta_rotation(0.0), np.nan)),
                             np.where(full, cal.dir(sideways(dirr)), np.nan))
-        log.info("visual odometry of video %s: %s", getattr(video, "video_id", "?"), out.summary())
-        self._steps[memo] = out
         return out
 
     def estimate(self, video, reference) -> Odometry:
