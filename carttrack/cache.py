@@ -293,6 +293,56 @@ def _read_input(path, what: str = "file") -> bytes:
 
 
 _FILE_DIGESTS: dict[str, tuple[tuple, bytes]] = {}  # path -> (its stat signature, sha256 of its bytes)
+_DIGEST_MEMOS: dict[Path, bool] = {}  # persistent memo files in use -> whether file_digest hashed a file since
+DIGEST_MEMO_VERSION = 1
+
+
+def digest_memo_path(cache_dir) -> Path:
+    return Path(cache_dir) / "digests" / f"files-v{DIGEST_MEMO_VERSION}.json"
+
+
+def use_digest_memo(cache_dir) -> None:
+    """Keep :func:`file_digest`'s memo also in ``cache_dir`` (one JSON file), so later
+    processes skip re-reading unchanged files: each entry is used only while the file's
+    stat signature (size, mtime_ns, ctime_ns, inode, device) is the one it was hashed
+    with, exactly as within one process. Read once per process; written (merged,
+    atomically) by :func:`hash_files` when it hashed new files. An unreadable memo
+    is ignored (the files are hashed again)."""
+    if cache_dir is None:
+        return
+    path = digest_memo_path(cache_dir)
+    if path in _DIGEST_MEMOS:
+        return
+    _merge_digest_memo(path)
+    _DIGEST_MEMOS[path] = False
+
+
+def _merge_digest_memo(path: Path) -> None:
+    try:
+        entries = json.loads(path.read_text())
+    except FileNotFoundError:
+        return
+    except (OSError, ValueError) as e:
+        log.warning("unreadable file-digest memo %s (%s): ignored", path, e)
+        return
+    try:
+        for key, (size, mtime, ctime, ino, dev, digest) in entries.items():
+            if key not in _FILE_DIGESTS:
+                _FILE_DIGESTS[key] = ((size, mtime, ctime, ino, dev), bytes.fromhex(digest))
+    except (TypeError, ValueError, AttributeError) as e:
+        log.warning("malformed file-digest memo %s (%s): ignored", path, e)
+
+
+def _save_digest_memos() -> None:
+    for path, dirty in list(_DIGEST_MEMOS.items()):
+        if not dirty:
+            continue
+        _merge_digest_memo(path)  # keep what other processes added meanwhile
+        try:
+            atomic_write_text(path, json.dumps({k: [*sig, d.hex()] for k, (sig, d) in _FILE_DIGESTS.items()}))
+        except OSError as e:
+            log.warning("cannot write the file-digest memo %s (%s)", path, e)
+        _DIGEST_MEMOS[path] = False
 
 
 def file_digest(path) -> bytes:
@@ -312,6 +362,8 @@ def file_digest(path) -> bytes:
         return hit[1]
     digest = hashlib.sha256(_read_input(path)).digest()
     _FILE_DIGESTS[key] = (sig, digest)
+    for memo in _DIGEST_MEMOS:
+        _DIGEST_MEMOS[memo] = True
     return digest
 
 
@@ -323,6 +375,8 @@ def hash_files(paths, names=None) -> str:
         h.update((names[i] if names is not None else Path(p).name).encode())
         h.update(b"\0")
         h.update(file_digest(p))
+    if _DIGEST_MEMOS:
+        _save_digest_memos()
     return h.hexdigest()[:16]
 
 

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from .cache import (CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash,
-                    warn_once)
+                    use_digest_memo, warn_once)
 from .errors import DataError
 
 log = logging.getLogger(__name__)
@@ -196,6 +196,7 @@ class FeatureStore:
         self.extractor = extractor
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.progress = progress
+        use_digest_memo(self.cache_dir)  # the images' digests, kept across processes (keys of the entries)
 
     def folder(self) -> Path:
         return self.cache_dir / "features" / f"{self.extractor.name}-{stable_hash(self.extractor.params)}"

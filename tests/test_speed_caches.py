@@ -72,3 +72,46 @@ def test_calibration_pairs_are_read_back_from_the_cache_without_a_search(tiny_da
     # without a cache folder nothing is persisted: the search runs
     with pytest.raises(pytest.fail.Exception, match="searched"):
         protocol.calibration_pairs("cnn", refs, None, 3)
+
+
+def test_file_digests_persist_across_processes_while_the_files_are_unchanged(tmp_path, monkeypatch):
+    """use_digest_memo: a later process (simulated by clearing the in-process memo) takes a
+    file's digest from CACHE/digests while its stat signature is the one it was hashed with;
+    a changed file is read again, and a broken memo file is only ignored."""
+    import os
+
+    import carttrack.cache as cache
+    monkeypatch.setattr(cache, "_FILE_DIGESTS", {})
+    monkeypatch.setattr(cache, "_DIGEST_MEMOS", {})
+    reads = []
+    real = cache._read_input
+    monkeypatch.setattr(cache, "_read_input", lambda p, what="file": reads.append(os.fspath(p)) or real(p, what))
+    files = [tmp_path / f"{i}.jpg" for i in range(3)]
+    for i, f in enumerate(files):
+        f.write_bytes(b"image %d" % i)
+    memo_dir = tmp_path / "cache"
+    cache.use_digest_memo(memo_dir)
+    h = cache.hash_files(files)
+    assert len(reads) == 3 and cache.digest_memo_path(memo_dir).is_file()
+
+    def new_process():
+        cache._FILE_DIGESTS.clear()
+        cache._DIGEST_MEMOS.clear()
+        cache.use_digest_memo(memo_dir)
+
+    new_process()
+    assert cache.hash_files(files) == h and len(reads) == 3  # nothing read
+    files[1].write_bytes(b"IMAGE 1")  # same size, new bytes: ctime / mtime change
+    new_process()
+    h2 = cache.hash_files(files)
+    assert h2 != h and reads[3:] == [os.fspath(files[1])]
+    new_process()
+    assert cache.hash_files(files) == h2 and len(reads) == 4  # the re-hash was written back
+    # a broken memo: ignored, every file read again, the memo rewritten
+    cache.digest_memo_path(memo_dir).write_text("[1, 2")
+    new_process()
+    assert cache.hash_files(files) == h2 and len(reads) == 7
+    # without a registered memo nothing persists
+    cache._FILE_DIGESTS.clear()
+    cache._DIGEST_MEMOS.clear()
+    assert cache.hash_files(files) == h2 and len(reads) == 10

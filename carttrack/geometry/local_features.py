@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from ..config import LocalFeatureSection
-from ..cache import atomic_save_npz, load_npz, stable_hash
+from ..cache import atomic_save_npz, load_npz, stable_hash, use_digest_memo
 from ..errors import DataError
 from ..features import IMAGE_SIZE_WH, images_key, npz_member_memmap
 
@@ -143,6 +143,7 @@ class LocalFeatureStore:
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.progress = progress
         self._memo: dict[str, LocalFeatureSet] = {}
+        use_digest_memo(self.cache_dir)  # the images' digests, kept across processes (keys of the entries)
 
     def folder(self) -> Path:
         return self.cache_dir / "local_features" / f"{self.extractor.name}-{stable_hash(self.extractor.params)}"
