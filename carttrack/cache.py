@@ -313,24 +313,27 @@ def use_digest_memo(cache_dir) -> None:
     path = digest_memo_path(cache_dir)
     if path in _DIGEST_MEMOS:
         return
-    _merge_digest_memo(path)
-    _DIGEST_MEMOS[path] = False
+    known = _merge_digest_memo(path)
+    _DIGEST_MEMOS[path] = len(_FILE_DIGESTS) > known  # this process knows more: written at the next hash_files
 
 
-def _merge_digest_memo(path: Path) -> None:
+def _merge_digest_memo(path: Path) -> int:
+    """Add the memo file's entries that this process lacks; returns how many it holds."""
     try:
         entries = json.loads(path.read_text())
     except FileNotFoundError:
-        return
+        return 0
     except (OSError, ValueError) as e:
         log.warning("unreadable file-digest memo %s (%s): ignored", path, e)
-        return
+        return 0
     try:
         for key, (size, mtime, ctime, ino, dev, digest) in entries.items():
             if key not in _FILE_DIGESTS:
                 _FILE_DIGESTS[key] = ((size, mtime, ctime, ino, dev), bytes.fromhex(digest))
     except (TypeError, ValueError, AttributeError) as e:
         log.warning("malformed file-digest memo %s (%s): ignored", path, e)
+        return 0
+    return len(entries)
 
 
 def _save_digest_memos() -> None:

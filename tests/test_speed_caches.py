@@ -111,6 +111,11 @@ def test_file_digests_persist_across_processes_while_the_files_are_unchanged(tmp
     cache.digest_memo_path(memo_dir).write_text("[1, 2")
     new_process()
     assert cache.hash_files(files) == h2 and len(reads) == 7
+    # a memo registered after the files were hashed gets them at the next hash_files
+    other = tmp_path / "other-cache"
+    cache.use_digest_memo(other)
+    cache.hash_files(files[:1])
+    assert json.loads(cache.digest_memo_path(other).read_text()).keys() == {os.fspath(f) for f in files}
     # without a registered memo nothing persists
     cache._FILE_DIGESTS.clear()
     cache._DIGEST_MEMOS.clear()
