@@ -13,11 +13,12 @@ def plot_store_map(ax, ref_pos_m, **kw):
 
 
 def plot_trajectory(ax, traj, ground_truth_pos_m=None, ref_pos_m=None, ellipses_every: int = 0,
-                    label: str = "estimate", color: str = "C1"):
+                    label: str = "estimate", color: str = "C1", ellipse_level: float = 0.95):
     """Estimated trajectory, ground truth where known, and the reference map.
 
-    ``ellipses_every`` > 0 draws the 2-sigma position ellipse of every n-th frame when
-    the trajectory has a covariance.
+    ``ellipses_every`` > 0 draws the ``ellipse_level`` (default 95 %) position ellipse
+    (chi-square, 2 degrees of freedom) of every n-th frame when the trajectory has a
+    covariance.
     """
     if ref_pos_m is not None:
         plot_store_map(ax, ref_pos_m)
@@ -26,13 +27,15 @@ def plot_trajectory(ax, traj, ground_truth_pos_m=None, ref_pos_m=None, ellipses_
     ax.plot(traj.pos_m[:, 0], traj.pos_m[:, 1], "-", color=color, lw=0.8, alpha=0.9, label=label)
     if ellipses_every and traj.cov is not None:
         from matplotlib.patches import Ellipse
+        from scipy.stats import chi2
+        k = float(np.sqrt(chi2.ppf(ellipse_level, 2)))  # semi-axis = k * sqrt(eigenvalue)
         for i in range(0, len(traj), ellipses_every):
             c = traj.cov[i, :2, :2]
             w, v = np.linalg.eigh(c)
             w = np.sqrt(np.maximum(w, 0.0))
             ang = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
-            ax.add_patch(Ellipse(traj.pos_m[i], 4 * w[1], 4 * w[0], angle=ang, fill=False, color=color,
-                                 lw=0.5, alpha=0.6))
+            ax.add_patch(Ellipse(traj.pos_m[i], 2 * k * w[1], 2 * k * w[0], angle=ang, fill=False, color=color,
+                                 lw=0.5, alpha=0.6, label=f"{100 * ellipse_level:g} % ellipses" if i == 0 else None))
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -60,6 +63,28 @@ def plot_error_tradeoff(ax, methods: dict[str, tuple[float, float]], lower_bound
     ax.set_yscale("symlog", linthresh=1.0)
     ax.grid(True, lw=0.3)
     ax.legend(fontsize=7)
+    return ax
+
+
+def plot_reliability(ax, curves: dict):
+    """Expected against observed coverage: ``curves`` maps a name to a list of
+    (expected, observed) pairs (:func:`carttrack.uncertainty.reliability`); a name ending
+    in ``(raw)`` is drawn dashed in the colour of the one before it."""
+    ax.plot([0, 1], [0, 1], "k:", lw=0.8, label="calibrated (diagonal)")
+    i = -1
+    for name, pts in curves.items():
+        raw = name.endswith("(raw)")
+        if not raw:
+            i += 1
+        x, y = zip(*pts)
+        ax.plot(x, y, "--" if raw else "-", marker=".", color=f"C{max(i, 0) % 10}", lw=1.0, label=name)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("expected coverage (nominal level)")
+    ax.set_ylabel("observed coverage (share of frames)")
+    ax.grid(True, lw=0.3)
+    ax.legend(fontsize=6, loc="upper left")
     return ax
 
 

@@ -240,6 +240,9 @@ class MethodResult:
     oe: np.ndarray   # per-frame orientation errors (deg)
     seconds: float
     trajectory: Trajectory
+    # with a covariance calibration (carttrack.uncertainty): the tracker's own output and the calibration
+    raw_trajectory: Trajectory | None = None
+    cov_calibration: object | None = None
 
     @property
     def fps(self) -> float:
@@ -252,6 +255,7 @@ class Evaluation:
     lower_bound: dict = field(default_factory=dict)  # alpha -> (pe, oe) pooled over folds
     ref_pos_m: dict = field(default_factory=dict)    # video -> reference positions of its fold
     gt_pos_m: dict = field(default_factory=dict)
+    gt_heading_rad: dict = field(default_factory=dict)
     skipped: list = field(default_factory=list)      # methods not run, with the reason
     notes: list = field(default_factory=list)        # calibration policy and configs, for the reports
 
@@ -273,6 +277,26 @@ class Evaluation:
         """Statistics of one video (None: every frame of every fold pooled)."""
         rs = self._of(method, video)
         return ErrorStats.from_errors(np.concatenate([r.pe for r in rs]), np.concatenate([r.oe for r in rs]))
+
+    def coverage(self, method: str, video: int | None = None, raw: bool = False):
+        """:class:`carttrack.uncertainty.CoverageStats` of one video (None: pooled), or
+        None when the method gives no covariance; ``raw``: before the covariance calibration."""
+        from .uncertainty import CoverageStats
+        n = self.nees(method, video, raw)
+        return None if n is None else CoverageStats.from_nees(n)
+
+    def nees(self, method: str, video: int | None = None, raw: bool = False):
+        """Per-frame :class:`carttrack.uncertainty.FrameNEES` of one video (None: pooled)."""
+        from .uncertainty import FrameNEES
+        rs = self._of(method, video)
+        trajs = [(r.raw_trajectory if raw and r.raw_trajectory is not None else r.trajectory, r) for r in rs]
+        if not rs or any(t.cov is None for t, _ in trajs):
+            return None
+        return FrameNEES.concat([FrameNEES.of(t, self.gt_pos_m[r.video], self.gt_heading_rad[r.video])
+                                 for t, r in trajs])
+
+    def calibrated_covariance(self, method: str) -> bool:
+        return any(r.raw_trajectory is not None for r in self._of(method, None))
 
     def fps(self, method: str, video: int | None = None) -> float:
         rs = self._of(method, video)
@@ -311,7 +335,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
                   fold_localizer: FoldLocalizer | None = None, verify=None, verify_config: Path | None = None,
                   geometry=None, odometry=None, visual_odometry=None,
-                  odometry_config: Path | None = None) -> Evaluation:
+                  odometry_config: Path | None = None, calibrate_covariance: bool = True) -> Evaluation:
     """Every method ``(localizer, --tracker option)`` (:meth:`Method.from_option`: ``tc`` is
     the temporal-constraint search) on every fold.
 
@@ -336,7 +360,13 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
     ``visual_odometry`` a ready :class:`carttrack.geometry.odometry.VisualOdometry`
     (default: built from ``odometry_config``, a TOML, or the defaults). With ``"both"``
     the trackers run without and with it on the same measurements, the latter named
-    ``...+odom+TRACKER``; methods that do not track are listed once."""
+    ``...+odom+TRACKER``; methods that do not track are listed once.
+
+    ``calibrate_covariance``: every tracker's output covariance goes through a
+    :class:`carttrack.uncertainty.CovarianceCalibration` fitted on the fold's calibration
+    pairs (the reference videos only; :func:`carttrack.uncertainty.fit_covariance_calibration`);
+    the tracker's own trajectory is kept in ``MethodResult.raw_trajectory``. Its time
+    is not in ``MethodResult.seconds``."""
     ev = Evaluation()
     plan: dict[str, list[Method]] = {}
     for lname in localizers:
@@ -370,6 +400,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
         vo_query = visual_odometry.estimate(video, refs) if needs_odometry else None
         ev.ref_pos_m[video.video_id] = np.concatenate([r.pos_m for r in refs])
         ev.gt_pos_m[video.video_id] = video.pos_m
+        ev.gt_heading_rad[video.video_id] = video.heading_rad
         lb = lower_bound_errors(video.pos_m, video.heading_rad, ev.ref_pos_m[video.video_id],
                                 np.concatenate([r.heading_rad for r in refs]))
         for a, (pe, oe) in lb.items():
@@ -402,9 +433,17 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                         t0 = time.perf_counter()
                         traj = tracker.track(meas)
                         secs = time.perf_counter() - t0
+                    raw, cal = None, None
+                    if method.tracks and calibrate_covariance and traj.cov is not None:
+                        from .uncertainty import fit_covariance_calibration
+                        cal = fit_covariance_calibration(method.tracker, tctx, cache_dir)
+                        if not cal.info.get("reason"):
+                            raw, traj = traj, cal.apply(traj)
                     pe, oe = frame_errors(traj, video)
                     mlabel = f"{label}+odom" if odo and odometry == "both" and method.tracks else label
-                    r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj)
+                    r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj, raw, cal)
+                    if cal is not None:
+                        ev.notes.append(f"video {video.video_id} {r.method}: covariance calibration {cal.summary()}")
                     ev.results.append(r)
                     log.info("video %d %s: pe_mean=%.3f oe_mean=%.2f (%.0f frames/s)", video.video_id, r.method,
                              pe.mean(), oe.mean(), r.fps)

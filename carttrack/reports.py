@@ -18,6 +18,9 @@ TABLE_COLS = [("pos_mean_m", "mean pos (m)", "{:.3f}"), ("pos_median_m", "median
               ("frac_pos_over_2m", "> 2 m (%)", "{:.2%}")]
 
 
+ELLIPSES_EVERY = 30  # trajectory plots draw the 95 % position ellipse of every n-th frame
+
+
 def table_rows(ev: Evaluation, baseline: str | None = None) -> list[dict]:
     """One row per (video, method), then the pooled rows (video "all"): the
     :class:`~carttrack.metrics.ErrorStats` fields, ``fps``, and with ``baseline`` the
@@ -54,6 +57,82 @@ def markdown_table(ev: Evaluation, baseline: str | None = None, with_fps: bool =
             vals.append(f"{row['fps']:.0f}")
         out.append("| " + " | ".join(vals) + " |")
     return "\n".join(out) + "\n"
+
+
+COVERAGE_COLS = [("pos_cover_68", "pos 68 %", "{:.1%}"), ("pos_cover_95", "pos 95 %", "{:.1%}"),
+                 ("pos_nees_mean", "pos NEES mean", "{:.2f}"), ("pos_nees_median", "pos NEES median", "{:.2f}"),
+                 ("heading_cover_68", "heading 68 %", "{:.1%}"), ("heading_cover_95", "heading 95 %", "{:.1%}"),
+                 ("heading_nees_mean", "heading NEES mean", "{:.2f}")]
+
+
+def coverage_rows(ev: Evaluation, raw: bool = False) -> list[dict]:
+    """One row per (video, method with a covariance), then the pooled rows: the
+    :class:`~carttrack.uncertainty.CoverageStats` fields (``raw``: before the covariance
+    calibration) and whether the covariance was calibrated."""
+    rows = []
+    for video in ev.videos + [None]:
+        for m in ev.methods:
+            c = ev.coverage(m, video, raw)
+            if c is not None:
+                rows.append({"video": "all" if video is None else str(video), "method": m,
+                             "calibrated": ev.calibrated_covariance(m) and not raw, **asdict(c)})
+    return rows
+
+
+def coverage_markdown(ev: Evaluation, raw: bool = False) -> str:
+    """The coverage table (nominal: 68 % / 95 %, NEES mean 2 for the position and 1 for the heading)."""
+    rows = coverage_rows(ev, raw)
+    if not rows:
+        return "(no method with a covariance)\n"
+    head = ["video", "method", "frames"] + [c[1] for c in COVERAGE_COLS]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        vals = [row["video"], row["method"] + (" (calibrated)" if row["calibrated"] else ""), str(row["frames"])]
+        vals += [fmt.format(row[key]).replace("%", " %") for key, _, fmt in COVERAGE_COLS]
+        out.append("| " + " | ".join(vals) + " |")
+    return "\n".join(out) + "\n"
+
+
+def coverage_csv_text(ev: Evaluation) -> str:
+    """Coverage rows after (``stage`` calibrated, or the tracker's own where nothing was
+    calibrated) and before (``stage`` raw) the covariance calibration."""
+    rows = [{"stage": "calibrated" if r["calibrated"] else "tracker", **r} for r in coverage_rows(ev)]
+    rows += [{"stage": "raw", **r} for r in coverage_rows(ev, raw=True) if ev.calibrated_covariance(r["method"])]
+    if not rows:
+        return ""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def plot_coverage_reliability(ev: Evaluation, out_path: Path, raw: bool = True) -> Path | None:
+    """reliability.png: expected against observed coverage, position and heading, every
+    method with a covariance (pooled frames); dashed: before the calibration."""
+    from .uncertainty import reliability
+    curves = {}
+    for m in ev.methods:
+        n = ev.nees(m)
+        if n is None:
+            continue
+        curves[m] = reliability(n)
+        if raw and ev.calibrated_covariance(m):
+            curves[m + " (raw)"] = reliability(ev.nees(m, raw=True))
+    if not curves:
+        return None
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from .plot import plot_reliability, save_figure
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    for ax, what in zip(axes, ("position", "heading")):
+        plot_reliability(ax, {m: c[what] for m, c in curves.items()})
+        ax.set_title(f"{what}: {'ellipses' if what == 'position' else 'intervals'}, all folds pooled")
+    path = save_figure(fig, out_path)
+    plt.close(fig)
+    return path
 
 
 def lower_bound_markdown(ev: Evaluation, with_paper: bool = True) -> str:
@@ -95,10 +174,18 @@ def write_reports(ev: Evaluation, out_dir: Path, baseline: str | None = None, he
     paths = {}
     md = header + "".join(f"- {n}\n" for n in ev.notes + ev.skipped) + ("\n" if ev.notes or ev.skipped else "")
     md += "## Leave-one-video-out\n\n" + markdown_table(ev, baseline, with_fps=True)
+    if coverage_rows(ev):
+        md += ("\n## Uncertainty: coverage of the position ellipses and heading intervals (nominal 68 % / 95 %; "
+               "NEES mean nominal 2 for the position, 1 for the heading)\n\n" + coverage_markdown(ev))
+        if any(ev.calibrated_covariance(m) for m in ev.methods):
+            md += "\nBefore the covariance calibration (the trackers' own covariance):\n\n" + coverage_markdown(ev, True)
     md += "\n## Table II of the paper next to ours\n\n" + paper_table_ii_markdown(ev)
     md += "\n## Table I: lower bound (optimal nearest neighbour, Eq. 1)\n\n" + lower_bound_markdown(ev)
     paths["markdown"] = atomic_write_text(out_dir / "evaluate.md", md)
     paths["csv"] = atomic_write_text(out_dir / "evaluate.csv", csv_text(ev, baseline))
+    cov_csv = coverage_csv_text(ev)
+    if cov_csv:
+        paths["coverage_csv"] = atomic_write_text(out_dir / "coverage.csv", cov_csv)
     if plots:
         import matplotlib
         matplotlib.use("Agg")
@@ -110,12 +197,15 @@ def write_reports(ev: Evaluation, out_dir: Path, baseline: str | None = None, he
         ax.set_title("EgoCart leave-one-video-out (all labelled videos)")
         paths["fig5"] = save_figure(fig, out_dir / "fig5.png")
         plt.close(fig)
+        rel = plot_coverage_reliability(ev, out_dir / "reliability.png")
+        if rel is not None:
+            paths["reliability"] = rel
         for v in ev.videos:
             ms = ev.methods
             fig, axes = plt.subplots(len(ms), 1, figsize=(9, 4.2 * len(ms)), squeeze=False)
             for ax, m in zip(axes[:, 0], ms):
                 r = ev.get(m, v)
-                plot_trajectory(ax, r.trajectory, ev.gt_pos_m[v], ev.ref_pos_m[v], ellipses_every=15)
+                plot_trajectory(ax, r.trajectory, ev.gt_pos_m[v], ev.ref_pos_m[v], ellipses_every=ELLIPSES_EVERY)
                 ax.set_title(f"video {v}: {m} (mean pos err {r.pe.mean():.2f} m, max {r.pe.max():.1f} m)")
             paths[f"traj_{v}"] = save_figure(fig, out_dir / f"trajectories_video{v}.png")
             plt.close(fig)

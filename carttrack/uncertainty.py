@@ -1,0 +1,449 @@
+"""Can the trackers' per-frame uncertainty be trusted? Measure it, and calibrate it.
+
+Every tracker returns a per-frame (x_m, y_m, heading_rad) covariance. This module
+
+* **measures** it against ground truth (:class:`CoverageStats`): for the position the
+  squared Mahalanobis distance of the true position under the 2x2 position block
+  (the position NEES, chi-square with 2 degrees of freedom when the covariance is
+  right), for the heading the squared wrapped error over ``sigma_heading_rad**2``
+  (chi-square with 1 degree of freedom); the share of frames inside the 68 % and 95 %
+  ellipses / intervals (their coverage), the mean and median NEES, and the observed
+  coverage at every level of :data:`RELIABILITY_LEVELS` (the reliability curve);
+* **calibrates** it (:class:`CovarianceCalibration`): a post-step on the tracker's
+  output ``Trajectory``, the same for every tracker::
+
+      Sigma_pos' = pos_scale * Sigma_pos + pos_floor_m**2 * I
+      sigma_heading'**2 = heading_scale * sigma_heading**2 + heading_floor_rad**2
+
+  (the position-heading cross terms scaled by ``sqrt(pos_scale * heading_scale)``, so
+  the 3x3 matrix stays positive semi-definite). The scale absorbs what makes a
+  tracker over-confident by a factor (measurement errors correlated in time, counted
+  as independent frames even after the fixed ``likelihood_power`` tempering), the
+  floor what does not shrink with more frames (the labels' own noise, the reference
+  poses' noise, a residual bias of the data association).
+
+The fit (:func:`fit_covariance_calibration`) never sees the query: it runs the
+tracker on the **calibration pairs** of the store context (each reference video
+localized against the other reference videos, :func:`carttrack.protocol.calibration_pairs`),
+each pair tracked by a tracker whose own measurement model and map were built from the
+*other* pairs only (leave-one-video-out inside the reference set, so the pair is as
+unseen as the query is), and picks the (scale, floor) on a grid that makes the pooled
+coverage of those runs match the nominal levels of :data:`FIT_LEVELS` (least squares
+over the levels; among equally good grid points the least inflation). Fits are kept
+in memory and, with a cache folder, on disk, keyed by everything they depend on (the
+tracker, its config file, the seed, the pairs' arrays and the package's source).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+from .angles import angle_diff_rad
+from .measurement import Trajectory
+
+log = logging.getLogger(__name__)
+
+NOMINAL_LEVELS = (0.68, 0.95)            # the levels reported in the tables
+FIT_LEVELS = (0.5, 0.68, 0.9, 0.95)      # the levels the calibration matches
+RELIABILITY_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.68, 0.7, 0.8, 0.9, 0.95, 0.99)
+POS_SCALE_GRID = tuple(float(x) for x in np.exp(np.linspace(np.log(0.25), np.log(400.0), 129)))
+POS_FLOOR_GRID_M = tuple(float(x) for x in np.linspace(0.0, 1.5, 61))
+HEADING_SCALE_GRID = POS_SCALE_GRID
+HEADING_FLOOR_GRID_RAD = tuple(float(x) for x in np.radians(np.linspace(0.0, 10.0, 51)))
+MAX_FIT_FRAMES = 8000   # frames used for a fit (evenly strided)
+MIN_FIT_FRAMES = 50
+VERSION = 1
+
+
+# --- measuring ------------------------------------------------------------------------
+
+def _check_truth(traj: Trajectory, truth_pos_m, truth_heading_rad) -> tuple[np.ndarray, np.ndarray]:
+    p = np.asarray(truth_pos_m, float)
+    h = np.asarray(truth_heading_rad, float)
+    n = len(traj)
+    if p.shape != (n, 2) or h.shape != (n,):
+        raise ValueError(f"ground truth has shapes {p.shape}, {h.shape}; the trajectory has {n} frames "
+                         f"(expected ({n}, 2), ({n},))")
+    if traj.cov is None:
+        raise ValueError(f"trajectory {traj.source or '(unnamed)'} has no covariance to check")
+    bad = ~np.isfinite(traj.cov).all(axis=(1, 2))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"trajectory {traj.source or '(unnamed)'} frame {i} ({traj.names[i]}): "
+                         "covariance is not finite")
+    return p, h
+
+
+def position_nees(pos_err_m: np.ndarray, cov_pos: np.ndarray) -> np.ndarray:
+    """Squared Mahalanobis distances e^T C^-1 e of (N, 2) errors under (N, 2, 2)
+    covariances (inf where C is singular and e is not zero, 0 where both are)."""
+    e = np.asarray(pos_err_m, float)
+    c = np.asarray(cov_pos, float)
+    a, b, d = c[:, 0, 0], 0.5 * (c[:, 0, 1] + c[:, 1, 0]), c[:, 1, 1]
+    det = a * d - b * b
+    q = d * e[:, 0] ** 2 - 2 * b * e[:, 0] * e[:, 1] + a * e[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(det > 0, q / det, np.where(np.hypot(e[:, 0], e[:, 1]) > 0, np.inf, 0.0))
+    return out
+
+
+def heading_nees(heading_err_rad: np.ndarray, var_heading_rad2: np.ndarray) -> np.ndarray:
+    """Squared wrapped heading errors over their variances (inf where the variance is 0)."""
+    e = np.asarray(heading_err_rad, float)
+    v = np.asarray(var_heading_rad2, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(v > 0, e * e / v, np.where(e != 0, np.inf, 0.0))
+
+
+@dataclass(frozen=True)
+class FrameNEES:
+    """Per-frame NEES of one trajectory against its ground truth."""
+
+    position: np.ndarray   # (N,) chi2(2) when the covariance is right
+    heading: np.ndarray    # (N,) chi2(1) when sigma_heading_rad is right
+
+    @classmethod
+    def of(cls, traj: Trajectory, truth_pos_m, truth_heading_rad) -> "FrameNEES":
+        p, h = _check_truth(traj, truth_pos_m, truth_heading_rad)
+        return cls(position_nees(traj.pos_m - p, traj.cov[:, :2, :2]),
+                   heading_nees(angle_diff_rad(traj.heading_rad, h), traj.cov[:, 2, 2]))
+
+    @classmethod
+    def concat(cls, items: list["FrameNEES"]) -> "FrameNEES":
+        return cls(np.concatenate([x.position for x in items]), np.concatenate([x.heading for x in items]))
+
+
+def coverage(nees: np.ndarray, level: float, dof: int) -> float:
+    """Share of frames whose NEES lies inside the ``level`` region of chi2(``dof``)."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"coverage level must lie in (0, 1), got {level}")
+    x = np.asarray(nees, float)
+    if len(x) == 0:
+        raise ValueError("coverage of no frames")
+    return float(np.mean(x <= chi2.ppf(level, dof)))
+
+
+@dataclass(frozen=True)
+class CoverageStats:
+    """How well a trajectory's covariance describes its errors (see the module doc).
+
+    ``pos_cover_68`` / ``pos_cover_95``: share of frames whose true position lies in
+    the 68 % / 95 % ellipse (nominal 0.68 / 0.95); ``pos_nees_mean`` (nominal 2) and
+    ``pos_nees_median`` (nominal 1.386); the same for the heading interval
+    (``heading_*``: nominal mean 1, median 0.455)."""
+
+    frames: int
+    pos_cover_68: float
+    pos_cover_95: float
+    pos_nees_mean: float
+    pos_nees_median: float
+    heading_cover_68: float
+    heading_cover_95: float
+    heading_nees_mean: float
+    heading_nees_median: float
+
+    @classmethod
+    def from_nees(cls, nees: FrameNEES) -> "CoverageStats":
+        p, h = nees.position, nees.heading
+        return cls(int(len(p)), coverage(p, 0.68, 2), coverage(p, 0.95, 2), float(np.mean(p)), float(np.median(p)),
+                   coverage(h, 0.68, 1), coverage(h, 0.95, 1), float(np.mean(h)), float(np.median(h)))
+
+    @classmethod
+    def of(cls, traj: Trajectory, truth_pos_m, truth_heading_rad) -> "CoverageStats":
+        return cls.from_nees(FrameNEES.of(traj, truth_pos_m, truth_heading_rad))
+
+    def summary(self) -> str:
+        """One line for the console."""
+        return (f"95 % ellipse covers {100 * self.pos_cover_95:.1f} %, 68 % {100 * self.pos_cover_68:.1f} % "
+                f"(pos NEES mean {self.pos_nees_mean:.2f}, median {self.pos_nees_median:.2f}; nominal 2, 1.39) | "
+                f"heading 95 % {100 * self.heading_cover_95:.1f} %, 68 % {100 * self.heading_cover_68:.1f} % "
+                f"(NEES mean {self.heading_nees_mean:.2f}; nominal 1)")
+
+
+def reliability(nees: FrameNEES, levels=RELIABILITY_LEVELS) -> dict[str, list[tuple[float, float]]]:
+    """(expected, observed) coverage at every level, for ``position`` and ``heading``."""
+    return {"position": [(float(a), coverage(nees.position, a, 2)) for a in levels],
+            "heading": [(float(a), coverage(nees.heading, a, 1)) for a in levels]}
+
+
+# --- calibrating ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CovarianceCalibration:
+    """The post-step on a tracker's covariance (see the module doc). The identity
+    (scale 1, floor 0) leaves a trajectory as it is."""
+
+    pos_scale: float = 1.0
+    pos_floor_m: float = 0.0
+    heading_scale: float = 1.0
+    heading_floor_rad: float = 0.0
+    info: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        for nm in ("pos_scale", "heading_scale"):
+            v = getattr(self, nm)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"CovarianceCalibration.{nm} must be finite and > 0, got {v}")
+        for nm in ("pos_floor_m", "heading_floor_rad"):
+            v = getattr(self, nm)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"CovarianceCalibration.{nm} must be finite and >= 0, got {v}")
+
+    @property
+    def is_identity(self) -> bool:
+        return self.pos_scale == 1.0 and self.heading_scale == 1.0 and self.pos_floor_m == 0 \
+            and self.heading_floor_rad == 0
+
+    def apply_cov(self, cov: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) -> (N, 3, 3): D cov D + diag(floor^2) with D = diag(sqrt scales)."""
+        c = np.asarray(cov, float)
+        if c.ndim != 3 or c.shape[1:] != (3, 3):
+            raise ValueError(f"covariance has shape {c.shape}, expected (N, 3, 3)")
+        d = np.sqrt(np.array([self.pos_scale, self.pos_scale, self.heading_scale]))
+        out = c * d[None, :, None] * d[None, None, :]
+        out = out + np.diag([self.pos_floor_m ** 2, self.pos_floor_m ** 2, self.heading_floor_rad ** 2])[None]
+        return out
+
+    def apply(self, traj: Trajectory) -> Trajectory:
+        """The trajectory with its covariance calibrated (unchanged without one)."""
+        if traj.cov is None:
+            return traj
+        return replace(traj, cov=self.apply_cov(traj.cov),
+                       extra={**traj.extra, "covariance_calibration": self.params()})
+
+    def params(self) -> dict:
+        return {k: v for k, v in asdict(self).items() if k != "info"}
+
+    def summary(self) -> str:
+        why = self.info.get("reason")
+        if why:
+            return f"not calibrated ({why})"
+        fit = self.info.get("fit_coverage", {})
+        return (f"position x{self.pos_scale:.2f} + ({self.pos_floor_m:.3f} m)^2, heading x{self.heading_scale:.2f} "
+                f"+ ({np.degrees(self.heading_floor_rad):.2f} deg)^2; fitted on {self.info.get('frames', 0)} frames "
+                f"of {self.info.get('runs', 0)} reference runs (each tracked with a tracker calibrated on the other "
+                f"reference videos only; their 95 %/68 % position coverage {_pct(fit.get('pos_cover_95'))}/"
+                f"{_pct(fit.get('pos_cover_68'))} before {_pct(fit.get('raw_pos_cover_95'))}/"
+                f"{_pct(fit.get('raw_pos_cover_68'))})")
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.0f} %"
+
+
+def _grid_fit(nees_fn, scales, floors, dof: int, levels) -> tuple[float, float, float]:
+    """The (scale, floor) of the grid whose coverage is closest to ``levels`` (sum of
+    squares), the least inflation among near ties. ``nees_fn(scales, floor)`` gives the
+    (len(scales), N) NEES of every frame under every scale with that floor."""
+    lv = np.asarray(levels, float)
+    thr = chi2.ppf(lv, dof)
+    a = np.asarray(scales, float)
+    best = None
+    for b in floors:
+        x = nees_fn(a, b)                                          # (A, N)
+        cov = np.stack([np.mean(x <= t, axis=1) for t in thr], 1)  # (A, L)
+        loss = np.sum((cov - lv[None]) ** 2, axis=1) + 1e-6 * (np.abs(np.log(a)) + b)
+        j = int(np.argmin(loss))
+        if best is None or loss[j] < best[0]:
+            best = (float(loss[j]), float(a[j]), float(b))
+    return best[1], best[2], best[0]
+
+
+def _pos_nees_grid(pos_err_m: np.ndarray, cov_pos: np.ndarray):
+    """``nees_fn`` of :func:`_grid_fit` for positions: in each frame's eigenbasis,
+    e^T (a C + b^2 I)^-1 e = sum_j e_j^2 / (a lambda_j + b^2)."""
+    c = 0.5 * (cov_pos + np.swapaxes(cov_pos, 1, 2))
+    lam, vec = np.linalg.eigh(c)
+    lam = np.maximum(lam, 0.0)
+    ej2 = np.einsum("nij,ni->nj", vec, pos_err_m) ** 2
+
+    def f(a, b):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = a[:, None, None] * lam[None] + b * b
+            q = np.where(ej2[None] > 0, ej2[None] / d, 0.0)
+        return q.sum(axis=2)
+    return f
+
+
+def _heading_nees_grid(err_rad: np.ndarray, var: np.ndarray):
+    e2 = err_rad * err_rad
+
+    def f(a, b):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(e2[None] > 0, e2[None] / (a[:, None] * var[None] + b * b), 0.0)
+    return f
+
+
+@dataclass(frozen=True)
+class ErrorSample:
+    """What a covariance fit needs of reference runs, pooled: per frame the position
+    error (N, 2) and its 2x2 covariance, the wrapped heading error and its variance."""
+
+    pos_err_m: np.ndarray
+    cov_pos: np.ndarray
+    heading_err_rad: np.ndarray
+    var_heading: np.ndarray
+
+    @classmethod
+    def of(cls, runs: list[tuple[Trajectory, object]]) -> "ErrorSample":
+        pe, cp, he, vh = [], [], [], []
+        for traj, video in runs:
+            p, h = _check_truth(traj, video.pos_m, video.heading_rad)
+            pe.append(traj.pos_m - p)
+            cp.append(traj.cov[:, :2, :2])
+            he.append(angle_diff_rad(traj.heading_rad, h))
+            vh.append(traj.cov[:, 2, 2])
+        if not pe:
+            return cls(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0))
+        return cls(np.concatenate(pe), np.concatenate(cp), np.concatenate(he), np.concatenate(vh))
+
+    def __len__(self) -> int:
+        return len(self.pos_err_m)
+
+    def strided(self, n_max: int) -> "ErrorSample":
+        if len(self) <= n_max:
+            return self
+        i = np.linspace(0, len(self) - 1, n_max).round().astype(int)
+        return ErrorSample(self.pos_err_m[i], self.cov_pos[i], self.heading_err_rad[i], self.var_heading[i])
+
+
+def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibration:
+    """The calibration whose coverage on ``sample`` is closest to ``levels`` (see the module doc)."""
+    if len(sample) < MIN_FIT_FRAMES:
+        return CovarianceCalibration(info={"reason": f"too few reference frames ({len(sample)} < {MIN_FIT_FRAMES})",
+                                           "frames": len(sample)})
+    s = sample.strided(MAX_FIT_FRAMES)
+    eye = np.eye(2)[None]
+    pa, pb, ploss = _grid_fit(_pos_nees_grid(s.pos_err_m, s.cov_pos), POS_SCALE_GRID, POS_FLOOR_GRID_M, 2, levels)
+    ha, hb, hloss = _grid_fit(_heading_nees_grid(s.heading_err_rad, s.var_heading), HEADING_SCALE_GRID,
+                              HEADING_FLOOR_GRID_RAD, 1, levels)
+    cal = CovarianceCalibration(pa, pb, ha, hb)
+    raw = FrameNEES(position_nees(sample.pos_err_m, sample.cov_pos), heading_nees(sample.heading_err_rad,
+                                                                                  sample.var_heading))
+    after = FrameNEES(position_nees(sample.pos_err_m, pa * sample.cov_pos + pb * pb * eye),
+                      heading_nees(sample.heading_err_rad, ha * sample.var_heading + hb * hb))
+    ca, cr = CoverageStats.from_nees(after), CoverageStats.from_nees(raw)
+    fit_cov = {**{k: v for k, v in asdict(ca).items() if "cover" in k},
+               **{f"raw_{k}": v for k, v in asdict(cr).items() if "cover" in k}}
+    at_edge = [nm for nm, v, grid in (("pos_scale", pa, POS_SCALE_GRID), ("pos_floor_m", pb, POS_FLOOR_GRID_M),
+                                      ("heading_scale", ha, HEADING_SCALE_GRID),
+                                      ("heading_floor_rad", hb, HEADING_FLOOR_GRID_RAD))
+               if v == grid[-1] or (v == grid[0] and "scale" in nm)]
+    if at_edge:
+        log.warning("covariance calibration: %s at the edge of the grid", ", ".join(at_edge))
+    return replace(cal, info={"frames": len(sample), "levels": list(levels), "loss_pos": ploss, "loss_heading": hloss,
+                              "fit_coverage": fit_cov, "at_grid_edge": at_edge})
+
+
+def fit_from_runs(runs: list[tuple[Trajectory, object]], levels=FIT_LEVELS) -> CovarianceCalibration:
+    """:func:`fit_from_errors` on (trajectory, labelled video) pairs pooled."""
+    cal = fit_from_errors(ErrorSample.of(runs), levels)
+    return replace(cal, info={**cal.info, "runs": len(runs)})
+
+
+# --- the fit from a store context -----------------------------------------------------
+
+_CACHE: "OrderedDict[str, CovarianceCalibration]" = OrderedDict()
+_CACHE_SIZE = 64
+_SOURCE_HASH: list[str] = []
+
+
+def _source_hash() -> str:
+    """sha1 of the package's Python sources: a fit depends on the trackers' code."""
+    if not _SOURCE_HASH:
+        h = hashlib.sha1()
+        root = Path(__file__).resolve().parent
+        for p in sorted(root.rglob("*.py")):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+        _SOURCE_HASH.append(h.hexdigest()[:16])
+    return _SOURCE_HASH[0]
+
+
+def _context_key(tracker: str, context, levels) -> str:
+    h = hashlib.sha1()
+    cfg = context.config_path
+    h.update(repr((VERSION, tracker, int(context.seed), tuple(levels), _source_hash(),
+                   None if cfg is None else Path(cfg).read_bytes())).encode())
+    for meas, video in context.calibration:
+        arrays = [meas.pos_m, meas.heading_rad, meas.score, meas.valid, meas.cov, meas.t_s, video.pos_m,
+                  video.heading_rad]
+        if meas.evidence is not None:
+            arrays += [meas.evidence.inliers, meas.evidence.verified, meas.evidence.refined,
+                       meas.evidence.refined_cov]
+        o = meas.odometry
+        if o is not None:
+            arrays += [o.dtheta_rad, o.sigma_theta_rad, o.dpos_m, o.sigma_xy_m, o.dir_rad, o.sigma_dir_rad]
+        h.update(b"O" if o is not None else b"-")
+        for a in arrays:
+            if a is not None:
+                h.update(np.ascontiguousarray(a).tobytes())
+        h.update(b"|")
+    return h.hexdigest()[:24]
+
+
+def reference_runs(tracker: str, context) -> list[tuple[Trajectory, object]]:
+    """Each calibration pair tracked by ``tracker`` built from a context that holds the
+    *other* pairs only (calibration and map): the reference runs a fit uses."""
+    from .trackers import make_tracker
+    pairs = list(context.calibration)
+    runs = []
+    for i, (meas, video) in enumerate(pairs):
+        others = [p for j, p in enumerate(pairs) if j != i]
+        if not others:
+            continue
+        sub = replace(context, ref_pos_m=np.concatenate([v.pos_m for _, v in others]),
+                      ref_heading_rad=np.concatenate([v.heading_rad for _, v in others]), calibration=others)
+        traj = make_tracker(tracker, sub).track(meas)
+        if traj.cov is not None and video.labelled:
+            runs.append((traj, video))
+    return runs
+
+
+def fit_covariance_calibration(tracker: str, context, cache_dir: Path | None = None,
+                               levels=FIT_LEVELS) -> CovarianceCalibration:
+    """The :class:`CovarianceCalibration` of ``tracker`` in the store of ``context``,
+    fitted on :func:`reference_runs` (never on a query); the identity with the reason in
+    ``info`` when there is nothing to fit on (fewer than two calibration pairs, a tracker
+    without covariance). Cached in memory and under ``cache_dir/covariance/`` by its inputs."""
+    if context is None or len(context.calibration) < 2:
+        return CovarianceCalibration(info={"reason": "fewer than two calibration pairs (reference videos)"})
+    key = _context_key(tracker, context, levels)
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    path = Path(cache_dir) / "covariance" / f"{tracker}-{key}.json" if cache_dir is not None else None
+    cal = _read(path) if path is not None else None
+    if cal is None:
+        runs = reference_runs(tracker, context)
+        if not runs:
+            cal = CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance on the reference runs"})
+        else:
+            cal = fit_from_runs(runs, levels)
+        cal = replace(cal, info={**cal.info, "tracker": tracker, "pairs": len(context.calibration)})
+        if path is not None:
+            from .cache import atomic_write_text
+            atomic_write_text(path, json.dumps({"params": cal.params(), "info": cal.info}, default=float, indent=1))
+    log.info("covariance calibration of %s: %s", tracker, cal.summary())
+    _CACHE[key] = cal
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return cal
+
+
+def _read(path: Path) -> CovarianceCalibration | None:
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        return CovarianceCalibration(**{k: float(v) for k, v in d["params"].items()}, info=dict(d["info"]))
+    except (ValueError, KeyError, TypeError, OSError) as e:
+        log.warning("%s: damaged covariance calibration (%s); refitting", path, e)
+        return None
