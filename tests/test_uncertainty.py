@@ -1,0 +1,297 @@
+"""Issue 15: the trackers' covariance, measured (coverage, NEES) and calibrated on the
+reference videos only (carttrack/uncertainty.py). Synthetic, seeded, closed-form where possible."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from carttrack import uncertainty as U
+from carttrack.data import load_dataset
+from carttrack.measurement import Measurements, Trajectory
+from carttrack.trackers import StoreContext
+
+
+def _covs(rng, n, lo=0.05, hi=1.0):
+    """n random 2x2 position covariances with stds spread over [lo, hi] m."""
+    s1, s2 = np.exp(rng.uniform(np.log(lo), np.log(hi), (2, n)))
+    a = rng.uniform(0, np.pi, n)
+    r = np.stack([np.stack([np.cos(a), -np.sin(a)], -1), np.stack([np.sin(a), np.cos(a)], -1)], -2)
+    return np.einsum("nij,nj,nkj->nik", r, np.stack([s1 ** 2, s2 ** 2], -1), r)
+
+
+def _draw(rng, cov):
+    return np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.standard_normal((len(cov), 2)))
+
+
+def _traj(pos, heading, cov3):
+    n = len(pos)
+    return Trajectory(tuple(f"f{i}" for i in range(n)), np.arange(n) / 3.0, pos, heading, cov3, source="test")
+
+
+def _cov3(cp, var_h):
+    c = np.zeros((len(cp), 3, 3))
+    c[:, :2, :2] = cp
+    c[:, 2, 2] = var_h
+    return c
+
+
+def test_position_nees_closed_form():
+    c = np.array([[[4.0, 0.0], [0.0, 1.0]], [[2.0, 1.0], [1.0, 2.0]], [[1.0, 0.0], [0.0, 0.0]]])
+    e = np.array([[2.0, 1.0], [1.0, -1.0], [0.0, 0.5]])
+    n = U.position_nees(e, c)
+    assert n[0] == pytest.approx(4 / 4 + 1 / 1)
+    assert n[1] == pytest.approx(np.array([1.0, -1.0]) @ np.linalg.inv(c[1]) @ np.array([1.0, -1.0]))
+    assert n[2] == np.inf  # a degenerate ellipse covers nothing off its centre
+    assert U.position_nees(np.zeros((1, 2)), np.zeros((1, 2, 2)))[0] == 0.0
+
+
+def test_coverage_of_draws_from_the_stated_gaussian_is_nominal():
+    rng = np.random.default_rng(0)
+    n = 40000
+    cp = _covs(rng, n)
+    sh = np.exp(rng.uniform(np.log(0.005), np.log(0.3), n))
+    truth_p, truth_h = rng.uniform(-20, 20, (n, 2)), rng.uniform(-np.pi, np.pi, n)
+    traj = _traj(truth_p + _draw(rng, cp), truth_h + sh * rng.standard_normal(n), _cov3(cp, sh ** 2))
+    c = U.CoverageStats.of(traj, truth_p, truth_h)
+    assert c.frames == n
+    for got, want in ((c.pos_cover_68, 0.68), (c.pos_cover_95, 0.95), (c.heading_cover_68, 0.68),
+                      (c.heading_cover_95, 0.95)):
+        assert got == pytest.approx(want, abs=0.01)
+    assert c.pos_nees_mean == pytest.approx(2.0, rel=0.05)
+    assert c.pos_nees_median == pytest.approx(2 * np.log(2), rel=0.05)
+    assert c.heading_nees_mean == pytest.approx(1.0, rel=0.05)
+    rel = U.reliability(U.FrameNEES.of(traj, truth_p, truth_h))
+    assert all(abs(o - e) < 0.015 for e, o in rel["position"] + rel["heading"])
+    # an over-confident covariance (true errors 4x the variance) is seen as such
+    small = U.CoverageStats.of(_traj(traj.pos_m, traj.heading_rad, _cov3(cp / 4, sh ** 2 / 4)), truth_p, truth_h)
+    assert small.pos_cover_95 == pytest.approx(1 - np.exp(-5.991 / 8), abs=0.01)  # chi2(2) cdf at 5.991/4
+
+
+def test_heading_errors_are_wrapped():
+    traj = _traj(np.zeros((2, 2)), np.array([np.pi - 0.01, -np.pi + 0.01]), _cov3(np.tile(np.eye(2), (2, 1, 1)),
+                                                                                  np.full(2, 0.02 ** 2)))
+    n = U.FrameNEES.of(traj, np.zeros((2, 2)), np.array([-np.pi + 0.01, np.pi - 0.01]))
+    assert n.heading == pytest.approx([1.0, 1.0])  # 0.02 rad across the wrap, not 2 pi - 0.02
+
+
+def test_calibration_recovers_a_known_inflation_and_holds_on_fresh_draws():
+    rng = np.random.default_rng(1)
+    n = 8000
+    cp = _covs(rng, n)
+    sh = np.exp(rng.uniform(np.log(0.005), np.log(0.2), n))
+    k_pos, k_h = 3.0, 2.0
+    sample = U.ErrorSample(_draw(rng, k_pos * cp), cp, np.sqrt(k_h) * sh * rng.standard_normal(n), sh ** 2)
+    cal = U.fit_from_errors(sample)
+    assert cal.pos_scale == pytest.approx(k_pos, rel=0.15) and cal.pos_floor_m <= 0.05
+    assert cal.heading_scale == pytest.approx(k_h, rel=0.15) and cal.heading_floor_rad <= np.radians(0.3)
+    # fresh draws of the same process: calibrated coverage nominal, raw coverage not
+    cp2 = _covs(rng, n)
+    truth = np.zeros((n, 2))
+    traj = _traj(_draw(rng, k_pos * cp2), np.sqrt(k_h) * 0.05 * rng.standard_normal(n), _cov3(cp2, 0.05 ** 2))
+    raw = U.CoverageStats.of(traj, truth, np.zeros(n))
+    after = U.CoverageStats.of(cal.apply(traj), truth, np.zeros(n))
+    assert raw.pos_cover_95 < 0.85
+    assert after.pos_cover_95 == pytest.approx(0.95, abs=0.015) and after.pos_cover_68 == pytest.approx(0.68, abs=0.02)
+    assert after.heading_cover_95 == pytest.approx(0.95, abs=0.015)
+
+
+def test_calibration_recovers_a_known_floor():
+    rng = np.random.default_rng(2)
+    n = 8000
+    cp = _covs(rng, n, 0.02, 0.8)
+    floor = 0.3
+    err = _draw(rng, cp + floor ** 2 * np.eye(2)[None])
+    cal = U.fit_from_errors(U.ErrorSample(err, cp, 0.01 * rng.standard_normal(n), np.full(n, 0.01 ** 2)))
+    assert cal.pos_floor_m == pytest.approx(floor, abs=0.06)
+    assert cal.pos_scale == pytest.approx(1.0, rel=0.25)
+
+
+def test_apply_keeps_psd_and_identity_changes_nothing():
+    rng = np.random.default_rng(3)
+    n = 50
+    a = rng.standard_normal((n, 3, 3))
+    cov = a @ np.swapaxes(a, 1, 2)
+    traj = _traj(rng.standard_normal((n, 2)), rng.uniform(-3, 3, n), cov)
+    same = U.CovarianceCalibration().apply(traj)
+    assert np.array_equal(same.cov, cov) and U.CovarianceCalibration().is_identity
+    cal = U.CovarianceCalibration(2.5, 0.2, 0.5, 0.01)
+    out = cal.apply(traj)
+    assert np.all(np.linalg.eigvalsh(out.cov) > -1e-12)
+    assert out.cov[:, 0, 0] == pytest.approx(2.5 * cov[:, 0, 0] + 0.04)
+    assert out.cov[:, 2, 2] == pytest.approx(0.5 * cov[:, 2, 2] + 1e-4)
+    assert out.cov[:, 0, 2] == pytest.approx(np.sqrt(1.25) * cov[:, 0, 2])
+    assert np.array_equal(out.pos_m, traj.pos_m) and out.extra["covariance_calibration"]["pos_scale"] == 2.5
+    no_cov = _traj(traj.pos_m, traj.heading_rad, None)
+    assert cal.apply(no_cov) is no_cov
+
+
+@pytest.mark.parametrize("kw, match", [({"pos_scale": 0.0}, "pos_scale"), ({"heading_scale": np.nan}, "heading_scale"),
+                                       ({"pos_floor_m": -0.1}, "pos_floor_m"),
+                                       ({"heading_floor_rad": np.inf}, "heading_floor_rad")])
+def test_bad_calibration_parameters_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        U.CovarianceCalibration(**kw)
+
+
+def test_bad_inputs_are_clear_errors():
+    traj = _traj(np.zeros((3, 2)), np.zeros(3), None)
+    with pytest.raises(ValueError, match="no covariance"):
+        U.CoverageStats.of(traj, np.zeros((3, 2)), np.zeros(3))
+    cov = _cov3(np.tile(np.eye(2), (3, 1, 1)), np.ones(3))
+    cov[1, 0, 0] = np.nan
+    with pytest.raises(ValueError, match=r"frame 1 \(f1\): covariance is not finite"):
+        U.CoverageStats.of(_traj(np.zeros((3, 2)), np.zeros(3), cov), np.zeros((3, 2)), np.zeros(3))
+    with pytest.raises(ValueError, match="ground truth has shapes"):
+        U.CoverageStats.of(_traj(np.zeros((3, 2)), np.zeros(3), np.abs(cov)), np.zeros((2, 2)), np.zeros(2))
+    with pytest.raises(ValueError, match="level"):
+        U.coverage(np.ones(3), 1.0, 2)
+    with pytest.raises(ValueError, match=r"expected \(N, 3, 3\)"):
+        U.CovarianceCalibration().apply_cov(np.zeros((3, 2, 2)))
+    few = U.fit_from_errors(U.ErrorSample(np.zeros((5, 2)), np.tile(np.eye(2), (5, 1, 1)), np.zeros(5), np.ones(5)))
+    assert few.is_identity and "too few reference frames" in few.info["reason"]
+
+
+# --- the fit never sees the query -------------------------------------------------------
+
+class _Video:
+    def __init__(self, vid, pos, heading):
+        self.video_id, self.pos_m, self.heading_rad = vid, pos, heading
+        self.names = tuple(f"{vid}L{i:06d}.jpg" for i in range(len(pos)))
+        self.labelled = True
+
+
+def _pair(rng, vid, n=400, k_pos=4.0):
+    """A reference video and its 'measurements': the truth plus errors 2x the std a fake tracker states."""
+    pos = np.cumsum(rng.normal(0, 0.1, (n, 2)), 0)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    meas = Measurements(tuple(f"{vid}L{i:06d}.jpg" for i in range(n)), np.arange(n) / 3.0,
+                        (pos + np.sqrt(k_pos) * 0.2 * rng.standard_normal((n, 2)))[:, None, :],
+                        (heading + 0.02 * rng.standard_normal(n))[:, None], np.ones((n, 1)), np.ones((n, 1), bool),
+                        source=f"fake{vid}")
+    return meas, _Video(vid, pos, heading)
+
+
+class _FakeTracker:
+    """Candidate 0 with a stated std of 0.2 m and 0.02 rad; records what it was built from and tracked."""
+
+    log: list = []
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+
+    def track(self, meas):
+        _FakeTracker.log.append((meas.source, [getattr(m, "source", None) for m, _ in self.ctx.calibration],
+                                 len(self.ctx.ref_pos_m)))
+        n = len(meas)
+        return Trajectory(meas.names, meas.t_s, meas.pos_m[:, 0], meas.heading_rad[:, 0],
+                          _cov3(np.tile(0.04 * np.eye(2), (n, 1, 1)), np.full(n, 0.02 ** 2)))
+
+
+@pytest.fixture
+def fake_tracker(monkeypatch):
+    import carttrack.trackers as T
+    _FakeTracker.log = []
+    monkeypatch.setattr(T, "make_tracker", lambda name, ctx: _FakeTracker(ctx))
+    U._CACHE.clear()
+    return _FakeTracker.log
+
+
+def test_reference_runs_track_each_pair_with_the_others_only(fake_tracker):
+    rng = np.random.default_rng(4)
+    pairs = [_pair(rng, v) for v in (0, 1, 2)]
+    ctx = StoreContext(np.concatenate([v.pos_m for _, v in pairs]), np.concatenate([v.heading_rad for _, v in pairs]),
+                       pairs, None, 0)
+    runs = U.reference_runs("smoother", ctx)
+    assert [v.video_id for _, v in runs] == [0, 1, 2]
+    for tracked, calib, n_map in fake_tracker:
+        assert tracked not in calib and len(calib) == 2 and n_map == 800  # its own poses not in the map either
+    cal = U.fit_covariance_calibration("smoother", ctx)
+    # errors 2x the stated std (a constant covariance: scale and floor trade off; the variance is what counts)
+    stated = _cov3(0.04 * np.eye(2)[None], np.full(1, 0.02 ** 2))
+    assert cal.apply_cov(stated)[0, 0, 0] == pytest.approx(4 * 0.04, rel=0.2)
+    assert cal.apply_cov(stated)[0, 2, 2] == pytest.approx(0.02 ** 2, rel=0.2)
+    assert cal.info["runs"] == 3 and cal.info["tracker"] == "smoother"
+    assert "fitted on 1200 frames of 3 reference runs" in cal.summary()
+
+
+def test_fit_is_cached_in_memory_and_on_disk(fake_tracker, tmp_path):
+    rng = np.random.default_rng(5)
+    pairs = [_pair(rng, v) for v in (0, 1)]
+    ctx = StoreContext(np.zeros((0, 2)), np.zeros(0), pairs, None, 0)
+    a = U.fit_covariance_calibration("pf", ctx, tmp_path)
+    n_tracks = len(fake_tracker)
+    assert U.fit_covariance_calibration("pf", ctx, tmp_path) is a and len(fake_tracker) == n_tracks
+    U._CACHE.clear()
+    b = U.fit_covariance_calibration("pf", ctx, tmp_path)  # from the disk
+    assert len(fake_tracker) == n_tracks and b.params() == a.params() and b.info["runs"] == 2
+    assert len(list((tmp_path / "covariance").glob("pf-*.json"))) == 1
+    U._CACHE.clear()
+    c = U.fit_covariance_calibration("ukf", ctx, tmp_path)  # another tracker: another fit
+    assert len(fake_tracker) > n_tracks and c.info["tracker"] == "ukf"
+    # too few pairs: the identity, with its reason
+    one = U.fit_covariance_calibration("pf", StoreContext(np.zeros((0, 2)), np.zeros(0), pairs[:1], None, 0))
+    assert one.is_identity and "fewer than two" in one.info["reason"]
+
+
+class FakeLocalization:
+    """Fold localizations from the ground truth plus a fixed offset (no model)."""
+
+    def localize_all(self, lname, video, refs, searches):
+        from carttrack.protocol import FoldLocalization
+        n = len(video)
+        m = Measurements(tuple(video.names), video.t_s.copy(), video.pos_m[:, None, :] + 0.3,
+                         video.heading_rad[:, None] + 0.05, np.ones((n, 1)), np.ones((n, 1), bool), None, None,
+                         f"fake:{lname}")
+        return {how: FoldLocalization(m, 0.01) for how in searches}
+
+
+@pytest.fixture
+def fake_store(monkeypatch):
+    import carttrack.protocol as P
+
+    def fake_store_context(lname, refs, cache_dir, k, seed, calibrate=True, progress=False, geometry=None,
+                           odometry=None):
+        return StoreContext(np.concatenate([r.pos_m for r in refs]), np.concatenate([r.heading_rad for r in refs]),
+                            [(FakeLocalization().localize_all(lname, r, [], ("nn",))["nn"].measurements, r)
+                             for r in refs], None, seed)
+    monkeypatch.setattr(P, "store_context", fake_store_context)
+    monkeypatch.setattr(P, "make_tracker", lambda name, ctx: _FakeTracker(ctx))
+    return P
+
+
+def test_evaluate_fits_on_the_reference_videos_not_the_query(tiny_dataset, monkeypatch, fake_store):
+    import carttrack.uncertainty as UU
+    P = fake_store
+    seen = []
+
+    def fake_fit(tracker, ctx, cache_dir=None, levels=UU.FIT_LEVELS):
+        seen.append((tracker, sorted(v.video_id for _, v in ctx.calibration)))
+        return UU.CovarianceCalibration(9.0, 0.0, 1.0, 0.0, info={"frames": 1, "runs": 2})
+
+    monkeypatch.setattr(UU, "fit_covariance_calibration", fake_fit)
+    ds = load_dataset(tiny_dataset)
+    ev = P.evaluate_lovo(ds, ["cnn"], ["none", "ukf"], fold_localizer=FakeLocalization(), verify=False,
+                         odometry=False)
+    assert seen == [("ukf", [1, 2]), ("ukf", [0, 2]), ("ukf", [0, 1])]
+    r = ev.get("cnn+ukf", 1)
+    assert r.trajectory.cov[:, 0, 0] == pytest.approx(9.0 * r.raw_trajectory.cov[:, 0, 0])
+    assert ev.calibrated_covariance("cnn+ukf") and ev.coverage("cnn") is None
+    assert ev.coverage("cnn+ukf", raw=True).pos_nees_mean == pytest.approx(9.0 * ev.coverage("cnn+ukf").pos_nees_mean)
+    assert any("video 1 cnn+ukf: covariance calibration position x9.00" in n for n in ev.notes)
+    off = P.evaluate_lovo(ds, ["cnn"], ["ukf"], fold_localizer=FakeLocalization(), verify=False, odometry=False,
+                          calibrate_covariance=False, videos=[0])
+    assert len(seen) == 3 and off.get("cnn+ukf", 0).raw_trajectory is None
+    assert not off.calibrated_covariance("cnn+ukf")
+
+
+def test_reports_have_the_coverage_table_and_the_reliability_plot(tiny_dataset, fake_store, tmp_path):
+    from carttrack.reports import coverage_csv_text, coverage_markdown, write_reports
+    P = fake_store
+    ev = P.evaluate_lovo(load_dataset(tiny_dataset), ["cnn"], ["none", "ukf"], fold_localizer=FakeLocalization(),
+                         verify=False, odometry=False, calibrate_covariance=False)
+    md = coverage_markdown(ev)
+    assert "| all | cnn+ukf | 36 |" in md and "pos 95 %" in md and "| cnn |" not in md
+    assert coverage_csv_text(ev).splitlines()[0].startswith("stage,video,method,calibrated,frames,pos_cover_68")
+    paths = write_reports(ev, tmp_path / "e", None, "# t\n")
+    assert paths["reliability"].stat().st_size > 1000 and paths["coverage_csv"].is_file()
+    assert "## Uncertainty: coverage" in paths["markdown"].read_text()
