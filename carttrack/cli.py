@@ -58,6 +58,13 @@ def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
                             "(with odometry named ...+odom+TRACKER)")
 
 
+def _covariance_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-calibrate-covariance", action="store_true",
+                   help="keep the tracker's own per-frame covariance (by default it is calibrated: a position "
+                        "and heading scale and floor fitted so that the reference videos' runs, each tracked "
+                        "against the other reference videos, have nominal 68 %%/95 %% coverage)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .localizers.registry import LOCALIZER_NAMES
     from .methods import TRACKER_OPTIONS
@@ -84,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size of the built-in synthetic store used when no dataset is given")
     cli_maps.add_run_options(p)  # storemap (issue 14): --map, --frames, --every, --format
     _verify_args(p)
+    _covariance_arg(p)
     _common(p)
 
     p = sub.add_parser("evaluate", help="leave-one-video-out over the labelled videos")
@@ -96,6 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config-dir", type=Path, default=None, help="folder of TRACKER.toml configs")
     p.add_argument("--no-plots", action="store_true")
     _verify_args(p, compare=True)
+    _covariance_arg(p)
     _common(p)
 
     p = sub.add_parser("smooth", help="track the per-frame predictions of any localizer (a CSV)")
@@ -206,7 +215,7 @@ def cmd_run(args) -> int:
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress, verify=False if args.no_verify else None,
                     verify_config=args.verify_config, odometry=not args.no_odometry,
-                    odometry_config=args.odometry_config)
+                    odometry_config=args.odometry_config, calibrate_covariance=not args.no_calibrate_covariance)
     write_trajectory_as(out, res.trajectory, args.format)
     ev = res.measurements.evidence
     verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "
@@ -215,7 +224,9 @@ def cmd_run(args) -> int:
           f"verification {verified}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)}")
     if Method.from_option(args.localizer, args.tracker).tracks:
+        from .uncertainty import calibration_line
         print("calibration: " + calibration_note(args.localizer))
+        print(calibration_line(None if args.no_calibrate_covariance else res.cov_calibration))
     truth = res.video
     if not truth.labelled and synth is not None:
         from .synthetic import ground_truth_video
@@ -223,6 +234,9 @@ def cmd_run(args) -> int:
         print("(unlabelled video of the synthetic store: scored against the generator's true poses)")
     if truth.labelled:
         print("errors: " + error_stats(res.trajectory, truth).summary())
+        if res.trajectory.cov is not None:
+            from .uncertainty import CoverageStats
+            print("uncertainty: " + CoverageStats.of(res.trajectory, truth.pos_m, truth.heading_rad).summary())
     else:
         print("errors: video is unlabelled (no ground truth)")
     print(f"trajectory written to {out}")
@@ -233,10 +247,10 @@ def cmd_run(args) -> int:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
         import numpy as np
-        from .plot import plot_trajectory, save_figure
+        from .plot import ELLIPSES_EVERY, plot_trajectory, save_figure
         fig, ax = plt.subplots(figsize=(10, 5))
         plot_trajectory(ax, res.trajectory, truth.pos_m, np.concatenate([v.pos_m for v in res.reference]),
-                        ellipses_every=15 if res.trajectory.cov is not None else 0)
+                        ellipses_every=ELLIPSES_EVERY if res.trajectory.cov is not None else 0)
         ax.set_title(f"video {args.video}: {args.localizer} + {args.tracker}")
         save_figure(fig, args.plot)
         plt.close(fig)
@@ -280,7 +294,8 @@ def cmd_evaluate(args) -> int:
     ds, origin, _ = _dataset(args)
     ev = evaluate_lovo(ds, locs, trks, args.k, cache, args.seed, videos,
                        args.config_dir, progress=not args.no_progress, verify=verify,
-                       verify_config=args.verify_config, odometry=odometry, odometry_config=args.odometry_config)
+                       verify_config=args.verify_config, odometry=odometry, odometry_config=args.odometry_config,
+                       calibrate_covariance=not args.no_calibrate_covariance)
     for line in ev.notes + ev.skipped:
         print(line)
     baseline = Method.from_option(locs[0], TC_OPTION).name() if TC_OPTION in trks else None
@@ -360,10 +375,10 @@ def _plot_map_run(path, res, truth_pos_m, title) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-    from .plot import plot_trajectory, save_figure
+    from .plot import ELLIPSES_EVERY, plot_trajectory, save_figure
     fig, ax = plt.subplots(figsize=(10, 5))
     plot_trajectory(ax, res.trajectory, truth_pos_m, np.concatenate([v.pos_m for v in res.reference]),
-                    ellipses_every=15 if res.trajectory.cov is not None else 0)
+                    ellipses_every=ELLIPSES_EVERY if res.trajectory.cov is not None else 0)
     ax.set_title(title)
     save_figure(fig, path)
     plt.close(fig)

@@ -136,7 +136,8 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
         raise CarttrackError(f"--odometry-config {args.odometry_config}: the store map {args.map} fixes the visual "
                              "odometry's config and calibration; rebuild the map with `map build --odometry-config`")
     runner = MapRunner(smap, cache, args.seed, progress=not args.no_progress, verify=False if args.no_verify else None,
-                       verify_config=args.verify_config, k=args.k, odometry=not args.no_odometry)
+                       verify_config=args.verify_config, k=args.k, odometry=not args.no_odometry,
+                       calibrate_covariance=not args.no_calibrate_covariance)
     truth = None
     if args.frames is not None:
         from .frames import load_frames
@@ -161,13 +162,18 @@ def cmd_run_map(args, check_outputs, check_tracker_options, dataset_of, plot=Non
     print(f"{label}: {len(res.trajectory)} frames, localizer=cnn tracker={args.tracker}, verification {verified}, "
           f"reference videos {','.join(str(v.video_id) for v in res.reference)} (from the map)")
     if Method.from_option("cnn", args.tracker).tracks:
+        from .uncertainty import calibration_line
         print("calibration: " + calibration_note("cnn"))
+        print(calibration_line(res.cov_calibration if runner.calibrate_covariance else None))
     figs = plausibility(res.trajectory, smap.ref_pos_m)
     print(f"plausibility: {100 * figs['fast_step_share']:.2f}% of steps faster than 2 m/s, "
           f"{100 * figs['off_map_share']:.2f}% of frames off the map")
     if truth is not None:
         from .metrics import error_stats
         print("errors: " + error_stats(res.trajectory, truth).summary())
+        if res.trajectory.cov is not None:
+            from .uncertainty import CoverageStats
+            print("uncertainty: " + CoverageStats.of(res.trajectory, truth.pos_m, truth.heading_rad).summary())
     else:
         print("errors: no ground truth")
     print(f"trajectory written to {out}")

@@ -25,6 +25,8 @@ class MapRunResult:
     measurements: Measurements
     trajectory: Trajectory
     reference: list[Video]
+    raw_trajectory: Trajectory | None = None   # the tracker's own output, before the covariance calibration
+    cov_calibration: object | None = None      # carttrack.uncertainty.CovarianceCalibration, when fitted
 
 
 class MapRunner:
@@ -35,11 +37,12 @@ class MapRunner:
 
     def __init__(self, smap: StoreMap, cache_dir: Path | None = None, seed: int = 0, progress: bool = False,
                  threads: int | None = None, verify: bool | None = None, verify_config: Path | None = None,
-                 k: int | None = None, odometry: bool = True):
+                 k: int | None = None, odometry: bool = True, calibrate_covariance: bool = True):
         from .config import load_config
         from .features import EfficientNetLite0, FeatureStore
         from .localizers.retrieval import RetrievalLocalizer
         self.map = smap
+        self.calibrate_covariance = bool(calibrate_covariance)  # on the map's calibration pairs (carttrack.uncertainty)
         where = smap.path or "<store map>"
         if k is not None and k != smap.k:
             raise CarttrackError(f"--k {k}: the store map {where} was built with k={smap.k} candidates per frame "
@@ -118,7 +121,12 @@ class MapRunner:
             from dataclasses import replace
             meas = replace(meas, odometry=self.odometry.estimate(video, self.map.reference))
         ctx = self.context(config_path) if method.tracks else None
-        return MapRunResult(video, meas, make_tracker(method.tracker, ctx).track(meas), self.map.reference)
+        traj = make_tracker(method.tracker, ctx).track(meas)
+        raw, cal = None, None
+        if method.tracks and self.calibrate_covariance:
+            from .uncertainty import calibrate_trajectory
+            raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, self.cache_dir)
+        return MapRunResult(video, meas, traj, self.map.reference, raw, cal)
 
 
 def plausibility(traj: Trajectory, ref_pos_m: np.ndarray, max_speed_mps: float = 2.0) -> dict:

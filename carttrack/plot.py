@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+ELLIPSES_EVERY = 30  # trajectory plots of run and evaluate: the 95 % position ellipse of every n-th frame
+
 
 def plot_store_map(ax, ref_pos_m, **kw):
     """The store's map: every reference position, as small grey dots."""

@@ -435,10 +435,8 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                         secs = time.perf_counter() - t0
                     raw, cal = None, None
                     if method.tracks and calibrate_covariance and traj.cov is not None:
-                        from .uncertainty import fit_covariance_calibration
-                        cal = fit_covariance_calibration(method.tracker, tctx, cache_dir)
-                        if not cal.info.get("reason"):
-                            raw, traj = traj, cal.apply(traj)
+                        from .uncertainty import calibrate_trajectory
+                        raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir)
                     pe, oe = frame_errors(traj, video)
                     mlabel = f"{label}+odom" if odo and odometry == "both" and method.tracks else label
                     r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj, raw, cal)

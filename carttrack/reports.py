@@ -18,9 +18,6 @@ TABLE_COLS = [("pos_mean_m", "mean pos (m)", "{:.3f}"), ("pos_median_m", "median
               ("frac_pos_over_2m", "> 2 m (%)", "{:.2%}")]
 
 
-ELLIPSES_EVERY = 30  # trajectory plots draw the 95 % position ellipse of every n-th frame
-
-
 def table_rows(ev: Evaluation, baseline: str | None = None) -> list[dict]:
     """One row per (video, method), then the pooled rows (video "all"): the
     :class:`~carttrack.metrics.ErrorStats` fields, ``fps``, and with ``baseline`` the
@@ -190,7 +187,7 @@ def write_reports(ev: Evaluation, out_dir: Path, baseline: str | None = None, he
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from .plot import plot_error_tradeoff, plot_trajectory, save_figure
+        from .plot import ELLIPSES_EVERY, plot_error_tradeoff, plot_trajectory, save_figure
         fig, ax = plt.subplots(figsize=(6, 4.5))
         pts = {m: (ev.stats(m).pos_mean_m, ev.stats(m).ori_mean_deg) for m in ev.methods}
         plot_error_tradeoff(ax, pts, lower_bound_rows(ev.lower_bound))

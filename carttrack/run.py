@@ -23,19 +23,25 @@ class RunResult:
     measurements: Measurements
     trajectory: Trajectory
     reference: list[Video]
+    raw_trajectory: Trajectory | None = None   # the tracker's own output, before the covariance calibration
+    cov_calibration: object | None = None      # carttrack.uncertainty.CovarianceCalibration, when fitted
 
 
 def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: str = "none", k: int = 10,
               cache_dir: Path | None = None, seed: int = 0, config_path: Path | None = None,
               progress: bool = False, verify: bool | None = None, verify_config: Path | None = None,
-              odometry: bool = True, odometry_config: Path | None = None) -> RunResult:
+              odometry: bool = True, odometry_config: Path | None = None,
+              calibrate_covariance: bool = True) -> RunResult:
     """``tracker``: a ``--tracker`` option (a tracker name, or ``tc``: the temporal-constraint
     search, see :mod:`carttrack.methods`); ``verify``: geometric verification of the
     candidates (None: on for the retrieval localizers); ``verify_config``: its TOML
     (default: the ``VerifyConfig`` defaults, mirrored by ``configs/verify.toml``).
     ``odometry``: visual odometry between consecutive frames for the tracker, of the
     query and of every calibration pair (on by default; not computed without a
-    tracker); ``odometry_config``: its TOML (default: ``configs/odometry.toml``'s values)."""
+    tracker); ``odometry_config``: its TOML (default: ``configs/odometry.toml``'s values).
+    ``calibrate_covariance``: the tracker's covariance goes through a
+    :class:`carttrack.uncertainty.CovarianceCalibration` fitted on the calibration pairs
+    (the reference videos only; see :func:`carttrack.uncertainty.calibrate_trajectory`)."""
     method = Method.from_option(localizer, tracker)
     video = dataset.video(video_id)
     reference = reference_for(dataset, video_id)
@@ -60,4 +66,8 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
         ctx = store_context(localizer, reference, cache_dir, k, seed, config_path, calibrate=calibrate,
                             progress=progress, geometry=geometry, odometry=vo)
     traj = make_tracker(method.tracker, ctx).track(meas)
-    return RunResult(video, meas, traj, reference)
+    raw, cal = None, None
+    if method.tracks and calibrate_covariance:
+        from .uncertainty import calibrate_trajectory
+        raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir)
+    return RunResult(video, meas, traj, reference, raw, cal)

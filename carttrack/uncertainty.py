@@ -355,12 +355,15 @@ _CACHE_SIZE = 64
 _SOURCE_HASH: list[str] = []
 
 
+SOURCES = ("trackers/*.py", "measurement.py", "odometry.py", "config.py", "angles.py", "uncertainty.py")
+
+
 def _source_hash() -> str:
-    """sha1 of the package's Python sources: a fit depends on the trackers' code."""
+    """sha1 of the sources a fit depends on (the trackers' code, :data:`SOURCES`)."""
     if not _SOURCE_HASH:
         h = hashlib.sha1()
         root = Path(__file__).resolve().parent
-        for p in sorted(root.rglob("*.py")):
+        for p in sorted(q for pat in SOURCES for q in root.glob(pat)):
             h.update(str(p.relative_to(root)).encode())
             h.update(p.read_bytes())
         _SOURCE_HASH.append(h.hexdigest()[:16])
@@ -447,3 +450,22 @@ def _read(path: Path) -> CovarianceCalibration | None:
     except (ValueError, KeyError, TypeError, OSError) as e:
         log.warning("%s: damaged covariance calibration (%s); refitting", path, e)
         return None
+
+
+def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Path | None = None):
+    """``(raw, calibrated, calibration)`` of a tracker's output in the store of
+    ``context``: ``raw`` is None (and ``calibrated`` is ``traj``) when there was nothing
+    to calibrate (no covariance, no calibration pairs: ``calibration.info["reason"]``)."""
+    if traj.cov is None:
+        return None, traj, CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
+    cal = fit_covariance_calibration(tracker, context, cache_dir)
+    if cal.info.get("reason"):
+        return None, traj, cal
+    return traj, cal.apply(traj), cal
+
+
+def calibration_line(cal: CovarianceCalibration | None) -> str:
+    """The ``covariance calibration: ...`` line of ``run`` (None: switched off)."""
+    if cal is None:
+        return "covariance calibration: off (--no-calibrate-covariance): the tracker's own covariance"
+    return "covariance calibration: " + cal.summary()

@@ -295,3 +295,52 @@ def test_reports_have_the_coverage_table_and_the_reliability_plot(tiny_dataset, 
     paths = write_reports(ev, tmp_path / "e", None, "# t\n")
     assert paths["reliability"].stat().st_size > 1000 and paths["coverage_csv"].is_file()
     assert "## Uncertainty: coverage" in paths["markdown"].read_text()
+
+
+# --- the command line -----------------------------------------------------------------
+
+def test_run_prints_the_covariance_calibration_and_the_flag_turns_it_off(tmp_path, tiny_dataset, capsys):
+    from carttrack.cli import main
+    common = ["run", "1", "--data", str(tiny_dataset), "--tracker", "ukf", "--cache", str(tmp_path / "c"),
+              "--no-progress"]
+    assert main(common + ["--out", str(tmp_path / "a.csv"), "--plot", str(tmp_path / "a.png")]) == 0
+    out = capsys.readouterr().out
+    # two reference videos of 12 frames: too few frames to fit, said so (identity)
+    assert "covariance calibration: not calibrated (too few reference frames (24 < 50))" in out
+    assert "uncertainty: 95 % ellipse covers" in out and (tmp_path / "a.png").stat().st_size > 1000
+    assert main(common + ["--out", str(tmp_path / "b.csv"), "--no-calibrate-covariance"]) == 0
+    out = capsys.readouterr().out
+    assert "covariance calibration: off (--no-calibrate-covariance)" in out
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()  # identity: same file
+
+
+def test_the_flag_exists_where_it_acts_only(tmp_path, capsys):
+    from carttrack.cli import build_parser
+    ap = build_parser()
+    assert ap.parse_args(["evaluate", "--no-calibrate-covariance"]).no_calibrate_covariance
+    assert ap.parse_args(["run", "3", "--no-calibrate-covariance"]).no_calibrate_covariance
+    for argv in (["map", "build", "--out", "m.ctmap", "--no-calibrate-covariance"],
+                 ["smooth", "in.csv", "--out", "o.csv", "--no-calibrate-covariance"]):
+        with pytest.raises(SystemExit):
+            ap.parse_args(argv)
+    assert "unrecognized arguments: --no-calibrate-covariance" in capsys.readouterr().err
+
+
+def test_plot_draws_95_percent_ellipses(tmp_path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    from carttrack.plot import plot_reliability, plot_trajectory
+    n = 61
+    cov = _cov3(np.tile(np.diag([1.0, 0.25]), (n, 1, 1)), np.full(n, 0.01))
+    traj = _traj(np.zeros((n, 2)), np.zeros(n), cov)
+    fig, ax = plt.subplots()
+    plot_trajectory(ax, traj, ellipses_every=30)
+    es = [p for p in ax.patches if isinstance(p, Ellipse)]
+    assert len(es) == 3
+    k = np.sqrt(-2 * np.log(0.05))  # chi2(2) 95 %: semi-axis k * sigma
+    assert sorted([es[0].width, es[0].height]) == pytest.approx([2 * k * 0.5, 2 * k * 1.0])
+    plot_reliability(ax, {"a": [(0.5, 0.4), (0.95, 0.9)], "a (raw)": [(0.5, 0.2), (0.95, 0.5)]})
+    plt.close(fig)
