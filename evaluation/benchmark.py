@@ -27,7 +27,8 @@ from carttrack.localizers.retrieval import DEFAULT_INDEX, DEFAULT_RESCORE
 from carttrack.methods import TC_OPTION, Method, search
 from carttrack.metrics import implausible_speed_fraction
 from carttrack.protocol import evaluate_lovo, reference_for, store_context
-from carttrack.reports import lower_bound_markdown, markdown_table, paper_table_ii_markdown, write_reports
+from carttrack.reports import (coverage_markdown, coverage_rows, lower_bound_markdown, markdown_table,
+                               paper_table_ii_markdown, write_reports)
 from carttrack.trackers import make_tracker
 
 HERE = Path(__file__).resolve().parent
@@ -170,6 +171,11 @@ def main(argv=None) -> int:
     md += markdown_table(ev, baseline, with_fps=True)
     md += ("\nframes/s: the tracker alone on precomputed measurements (for `cnn` and `cnn+tc`: the "
            "retrieval itself on cached features).\n")
+    if coverage_rows(ev):
+        md += ("\n## Uncertainty: coverage of the 68 % / 95 % position ellipses and heading intervals, mean NEES "
+               "(nominal 2 / 1), after the covariance calibration (fitted per fold on the reference videos only; "
+               "`evaluation/uncertainty_benchmark.py` has the fits and the diagnostics)\n\n" + coverage_markdown(ev))
+        md += "\nBefore (the trackers' own covariance):\n\n" + coverage_markdown(ev, raw=True)
     if args.synthetic:
         md += ("\n## Does the tracker beat per-frame 1-NN on every labelled video? (the synthetic store's "
                "criterion; the default tracker of `carttrack run` is the smoother)\n\n" + versus_top1(ev, trackers))
@@ -190,7 +196,9 @@ def main(argv=None) -> int:
         except ImportError:
             pass
     md += (f"\n## Plots\n\n- `benchmark_artifacts{suffix}/fig5.png`: mean position error against mean orientation "
-           f"error per method with the lower-bound curve\n- `benchmark_artifacts{suffix}/trajectories_videoN.png`\n")
+           f"error per method with the lower-bound curve\n- `benchmark_artifacts{suffix}/trajectories_videoN.png` (95 % "
+           f"ellipses of every 30th frame)\n- `benchmark_artifacts{suffix}/reliability.png`: expected against observed "
+           "coverage of the ellipses and intervals\n")
     atomic_write_text(args.out / f"results{suffix}.md", md)
     print(md)
     return 0
