@@ -185,6 +185,8 @@ class CovarianceCalibration:
     heading_scale: float = 1.0
     heading_floor_rad: float = 0.0
     info: dict = field(default_factory=dict, compare=False)
+    # the reference frames it was fitted on (an ErrorSample; None when read from the disk cache)
+    sample: object | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         for nm in ("pos_scale", "heading_scale"):
@@ -219,7 +221,8 @@ class CovarianceCalibration:
                        extra={**traj.extra, "covariance_calibration": self.params()})
 
     def params(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k != "info"}
+        return {"pos_scale": self.pos_scale, "pos_floor_m": self.pos_floor_m, "heading_scale": self.heading_scale,
+                "heading_floor_rad": self.heading_floor_rad}
 
     def summary(self) -> str:
         why = self.info.get("reason")
@@ -339,7 +342,7 @@ def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibra
     if at_edge:
         log.warning("covariance calibration: %s at the edge of the grid", ", ".join(at_edge))
     return replace(cal, info={"frames": len(sample), "levels": list(levels), "loss_pos": ploss, "loss_heading": hloss,
-                              "fit_coverage": fit_cov, "at_grid_edge": at_edge})
+                              "fit_coverage": fit_cov, "at_grid_edge": at_edge}, sample=sample)
 
 
 def fit_from_runs(runs: list[tuple[Trajectory, object]], levels=FIT_LEVELS) -> CovarianceCalibration:

@@ -131,12 +131,34 @@ def power_runs(ds, args, cache, videos, powers) -> str:
     return "\n".join(rows) + "\n"
 
 
+def dump(ev, ds, path: Path) -> None:
+    from carttrack.angles import angle_diff_rad
+    from carttrack.cache import atomic_save_npz
+    arrays = {}
+    for r in ev.results:
+        t = r.raw_trajectory or r.trajectory
+        if t.cov is None:
+            continue
+        v = ds.video(r.video)
+        tag = f"{r.method}|{r.video}"
+        arrays[f"q_err|{tag}"] = t.pos_m - v.pos_m
+        arrays[f"q_cov|{tag}"] = t.cov
+        arrays[f"q_herr|{tag}"] = angle_diff_rad(t.heading_rad, v.heading_rad)
+        s = getattr(r.cov_calibration, "sample", None)
+        if s is not None:
+            arrays[f"r_err|{tag}"], arrays[f"r_cov|{tag}"] = s.pos_err_m, s.cov_pos
+            arrays[f"r_herr|{tag}"], arrays[f"r_var|{tag}"] = s.heading_err_rad, s.var_heading
+    atomic_save_npz(path, **arrays)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_common_options(ap, HERE / "results_uncertainty.md", default_trackers="smoother")
     ap.add_argument("--videos", default=None, help="comma-separated test videos (default: every labelled video)")
     ap.add_argument("--likelihood-powers", default="", help="also measure the smoother's raw coverage with these "
                     "measurement.likelihood_power values (comma-separated; default: none)")
+    ap.add_argument("--dump", type=Path, default=None, help="also write the per-frame errors and covariances "
+                    "(reference runs of every fit, raw query runs) to this .npz")
     ap.add_argument("--artifacts", type=Path, default=HERE / "uncertainty_artifacts",
                     help="folder of the evaluate reports and plots (reliability.png)")
     args = ap.parse_args(argv)
@@ -155,6 +177,8 @@ def main(argv=None) -> int:
               "(the defaults of `run` and `evaluate`)\n"
               f"- wall time of the evaluation (tracking, covariance calibration fits included): {wall:.0f} s\n\n")
     write_reports(ev, args.artifacts, None, header)
+    if args.dump is not None:
+        dump(ev, ds, args.dump)
     md = header
     md += ("## After the covariance calibration (fitted per fold on the reference videos only)\n\n"
            + coverage_markdown(ev))
