@@ -17,19 +17,22 @@ Every tracker returns a per-frame (x_m, y_m, heading_rad) covariance. This modul
 
   (the position-heading cross terms scaled by ``sqrt(pos_scale * heading_scale)``, so
   the 3x3 matrix stays positive semi-definite). The scale absorbs what makes a
-  tracker over-confident by a factor (measurement errors correlated in time, counted
-  as independent frames even after the fixed ``likelihood_power`` tempering), the
-  floor what does not shrink with more frames (the labels' own noise, the reference
-  poses' noise, a residual bias of the data association).
+  tracker over-confident by a factor (measurement errors correlated in time over tens
+  of frames, counted as independent frames even after the fixed ``likelihood_power``
+  tempering), the floor what does not shrink with more frames: a constant offset of a
+  whole video's errors (on EgoCart the heading errors of a video are offset by up to
+  1.5 deg, its labels' own bias against the other videos'; a biased data association).
 
 The fit (:func:`fit_covariance_calibration`) never sees the query: it runs the
 tracker on the **calibration pairs** of the store context (each reference video
 localized against the other reference videos, :func:`carttrack.protocol.calibration_pairs`),
 each pair tracked by a tracker whose own measurement model and map were built from the
 *other* pairs only (leave-one-video-out inside the reference set, so the pair is as
-unseen as the query is), and picks the (scale, floor) on a grid that makes the pooled
-coverage of those runs match the nominal levels of :data:`FIT_LEVELS` (least squares
-over the levels; among equally good grid points the least inflation). Fits are kept
+unseen as the query is). The floors are the root mean square of those runs' offsets
+(each run's median error: the spread of the per-video offsets a query will have too);
+the scales are picked on a grid so that the pooled coverage of the runs matches the
+nominal levels of :data:`FIT_LEVELS` (least squares over the levels; among equally
+good grid points the least inflation). Fits are kept
 in memory and, with a cache folder, on disk, keyed by everything they depend on (the
 tracker, its config file, the seed, the pairs' arrays and the package's source).
 """
@@ -293,19 +296,31 @@ class ErrorSample:
     cov_pos: np.ndarray
     heading_err_rad: np.ndarray
     var_heading: np.ndarray
+    run: np.ndarray | None = None   # (N,) int: which reference run (video) each frame is of; None: one run
 
     @classmethod
     def of(cls, runs: list[tuple[Trajectory, object]]) -> "ErrorSample":
-        pe, cp, he, vh = [], [], [], []
-        for traj, video in runs:
+        pe, cp, he, vh, ri = [], [], [], [], []
+        for i, (traj, video) in enumerate(runs):
             p, h = _check_truth(traj, video.pos_m, video.heading_rad)
             pe.append(traj.pos_m - p)
             cp.append(traj.cov[:, :2, :2])
             he.append(angle_diff_rad(traj.heading_rad, h))
             vh.append(traj.cov[:, 2, 2])
+            ri.append(np.full(len(traj), i))
         if not pe:
-            return cls(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0))
-        return cls(np.concatenate(pe), np.concatenate(cp), np.concatenate(he), np.concatenate(vh))
+            return cls(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0), np.zeros(0, int))
+        return cls(np.concatenate(pe), np.concatenate(cp), np.concatenate(he), np.concatenate(vh), np.concatenate(ri))
+
+    def offsets(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Per run the median position error (R, 2) and median heading error (R,): the
+        constant part of a video's errors (its labels' own offset, a biased data
+        association); None with fewer than two runs."""
+        if self.run is None or len(np.unique(self.run)) < 2:
+            return None
+        ids = np.unique(self.run)
+        return (np.array([np.median(self.pos_err_m[self.run == i], axis=0) for i in ids]),
+                np.array([np.median(self.heading_err_rad[self.run == i]) for i in ids]))
 
     def __len__(self) -> int:
         return len(self.pos_err_m)
@@ -314,19 +329,30 @@ class ErrorSample:
         if len(self) <= n_max:
             return self
         i = np.linspace(0, len(self) - 1, n_max).round().astype(int)
-        return ErrorSample(self.pos_err_m[i], self.cov_pos[i], self.heading_err_rad[i], self.var_heading[i])
+        return ErrorSample(self.pos_err_m[i], self.cov_pos[i], self.heading_err_rad[i], self.var_heading[i],
+                           None if self.run is None else self.run[i])
 
 
 def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibration:
-    """The calibration whose coverage on ``sample`` is closest to ``levels`` (see the module doc)."""
+    """The calibration whose coverage on ``sample`` is closest to ``levels`` (see the module doc).
+
+    With two or more runs the floors are the root mean square of the runs' offsets
+    (:meth:`ErrorSample.offsets`: per axis for the position) and only the scales are
+    fitted; with one run the floors are fitted too."""
     if len(sample) < MIN_FIT_FRAMES:
         return CovarianceCalibration(info={"reason": f"too few reference frames ({len(sample)} < {MIN_FIT_FRAMES})",
                                            "frames": len(sample)})
     s = sample.strided(MAX_FIT_FRAMES)
     eye = np.eye(2)[None]
-    pa, pb, ploss = _grid_fit(_pos_nees_grid(s.pos_err_m, s.cov_pos), POS_SCALE_GRID, POS_FLOOR_GRID_M, 2, levels)
+    off = sample.offsets()
+    if off is None:
+        pos_floors, heading_floors = POS_FLOOR_GRID_M, HEADING_FLOOR_GRID_RAD
+    else:
+        pos_floors = (float(np.sqrt(np.mean(np.sum(off[0] ** 2, axis=1)) / 2)),)
+        heading_floors = (float(np.sqrt(np.mean(off[1] ** 2))),)
+    pa, pb, ploss = _grid_fit(_pos_nees_grid(s.pos_err_m, s.cov_pos), POS_SCALE_GRID, pos_floors, 2, levels)
     ha, hb, hloss = _grid_fit(_heading_nees_grid(s.heading_err_rad, s.var_heading), HEADING_SCALE_GRID,
-                              HEADING_FLOOR_GRID_RAD, 1, levels)
+                              heading_floors, 1, levels)
     cal = CovarianceCalibration(pa, pb, ha, hb)
     raw = FrameNEES(position_nees(sample.pos_err_m, sample.cov_pos), heading_nees(sample.heading_err_rad,
                                                                                   sample.var_heading))
@@ -335,14 +361,15 @@ def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibra
     ca, cr = CoverageStats.from_nees(after), CoverageStats.from_nees(raw)
     fit_cov = {**{k: v for k, v in asdict(ca).items() if "cover" in k},
                **{f"raw_{k}": v for k, v in asdict(cr).items() if "cover" in k}}
-    at_edge = [nm for nm, v, grid in (("pos_scale", pa, POS_SCALE_GRID), ("pos_floor_m", pb, POS_FLOOR_GRID_M),
+    at_edge = [nm for nm, v, grid in (("pos_scale", pa, POS_SCALE_GRID), ("pos_floor_m", pb, pos_floors),
                                       ("heading_scale", ha, HEADING_SCALE_GRID),
-                                      ("heading_floor_rad", hb, HEADING_FLOOR_GRID_RAD))
-               if v == grid[-1] or (v == grid[0] and "scale" in nm)]
+                                      ("heading_floor_rad", hb, heading_floors))
+               if len(grid) > 1 and (v == grid[-1] or (v == grid[0] and "scale" in nm))]
     if at_edge:
         log.warning("covariance calibration: %s at the edge of the grid", ", ".join(at_edge))
     return replace(cal, info={"frames": len(sample), "levels": list(levels), "loss_pos": ploss, "loss_heading": hloss,
-                              "fit_coverage": fit_cov, "at_grid_edge": at_edge}, sample=sample)
+                              "fit_coverage": fit_cov, "at_grid_edge": at_edge,
+                              "floors": "fitted" if off is None else "run offsets"}, sample=sample)
 
 
 def fit_from_runs(runs: list[tuple[Trajectory, object]], levels=FIT_LEVELS) -> CovarianceCalibration:

@@ -95,15 +95,27 @@ def test_calibration_recovers_a_known_inflation_and_holds_on_fresh_draws():
     assert after.heading_cover_95 == pytest.approx(0.95, abs=0.015)
 
 
-def test_calibration_recovers_a_known_floor():
+def test_calibration_recovers_a_known_floor_from_the_runs_offsets():
+    """Every run (video) offset by a constant of RMS 0.3 m per axis and 1.5 deg: the floors are
+    those offsets' RMS, the scales stay 1 (the within-run errors are as stated)."""
     rng = np.random.default_rng(2)
-    n = 8000
-    cp = _covs(rng, n, 0.02, 0.8)
-    floor = 0.3
-    err = _draw(rng, cp + floor ** 2 * np.eye(2)[None])
-    cal = U.fit_from_errors(U.ErrorSample(err, cp, 0.01 * rng.standard_normal(n), np.full(n, 0.01 ** 2)))
-    assert cal.pos_floor_m == pytest.approx(floor, abs=0.06)
-    assert cal.pos_scale == pytest.approx(1.0, rel=0.25)
+    n_run, n = 8, 1500
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]] * 2, float)
+    err, cov, herr, var, run = [], [], [], [], []
+    for i in range(n_run):
+        cp = _covs(rng, n, 0.02, 0.8)
+        sh = np.exp(rng.uniform(np.log(0.005), np.log(0.05), n))
+        err.append(_draw(rng, cp) + 0.3 * signs[i])
+        herr.append(sh * rng.standard_normal(n) + np.radians(1.5) * signs[i, 0])
+        cov.append(cp), var.append(sh ** 2), run.append(np.full(n, i))
+    sample = U.ErrorSample(*(np.concatenate(x) for x in (err, cov, herr, var, run)))
+    cal = U.fit_from_errors(sample)
+    assert cal.info["floors"] == "run offsets"
+    assert cal.pos_floor_m == pytest.approx(0.3, abs=0.02)
+    assert cal.heading_floor_rad == pytest.approx(np.radians(1.5), rel=0.05)
+    # without the runs (one pooled run) the floors are fitted on the grid instead
+    one = U.fit_from_errors(U.ErrorSample(*(np.concatenate(x) for x in (err, cov, herr, var))))
+    assert one.info["floors"] == "fitted" and one.pos_floor_m > 0.1
 
 
 def test_apply_keeps_psd_and_identity_changes_nothing():
