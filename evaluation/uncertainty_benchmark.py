@@ -157,6 +157,8 @@ def main(argv=None) -> int:
     ap.add_argument("--videos", default=None, help="comma-separated test videos (default: every labelled video)")
     ap.add_argument("--likelihood-powers", default="", help="also measure the smoother's raw coverage with these "
                     "measurement.likelihood_power values (comma-separated; default: none)")
+    ap.add_argument("--no-verify", action="store_true", help="no geometric verification (on by default)")
+    ap.add_argument("--no-odometry", action="store_true", help="no visual odometry (on by default)")
     ap.add_argument("--dump", type=Path, default=None, help="also write the per-frame errors and covariances "
                     "(reference runs of every fit, raw query runs) to this .npz")
     ap.add_argument("--artifacts", type=Path, default=HERE / "uncertainty_artifacts",
@@ -168,13 +170,15 @@ def main(argv=None) -> int:
     trackers = [t for t in args.trackers.split(",") if t]
     started, load0 = now(), load()
     t0 = time.perf_counter()
-    ev = evaluate_lovo(ds, ["cnn"], trackers, args.k, cache, args.seed, videos, calibrate_covariance=True)
+    ev = evaluate_lovo(ds, ["cnn"], trackers, args.k, cache, args.seed, videos, calibrate_covariance=True,
+                       verify=False if args.no_verify else None, odometry=not args.no_odometry)
     wall = time.perf_counter() - t0
     header = (f"# Uncertainty: coverage of the trackers' covariance, leave-one-video-out\n\n"
               f"- command: `{command('uncertainty_benchmark.py', argv)}`\n- data: {args.data}\n"
               f"- machine: {machine()}\n- date: {started}\n- load at the start: {load0}; at the end: {load()}\n"
-              f"- localizer: cnn (1-NN retrieval, top-{args.k}), geometric verification and visual odometry on "
-              "(the defaults of `run` and `evaluate`)\n"
+              f"- localizer: cnn (1-NN retrieval, top-{args.k}), geometric verification "
+              f"{'off' if args.no_verify else 'on'}, visual odometry {'off' if args.no_odometry else 'on'} "
+              "(both on: the defaults of `run` and `evaluate`)\n"
               f"- wall time of the evaluation (tracking, covariance calibration fits included): {wall:.0f} s\n\n")
     write_reports(ev, args.artifacts, None, header)
     if args.dump is not None:
