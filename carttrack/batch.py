@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 SUMMARY_COLUMNS = ["id", "frames", "n_frames", "seconds", "status", "fast_step_share", "off_map_share",
                    "pos_err_mean_m", "pos_err_median_m", "ori_err_mean_deg", "output", "error"]
 FIGURES = ("fast_step_share", "off_map_share", "pos_err_mean_m", "pos_err_median_m", "ori_err_mean_deg")
-RECORD_VERSION = 1
+RECORD_VERSION = 2  # 2: outputs carry the calibrated covariance (records of 1 are redone)
 
 
 @dataclass(frozen=True)
@@ -72,11 +72,13 @@ class Settings:
     fmt: str = "csv"
     every: int = 1
     seed: int = 0
+    calibrate_covariance: bool = True  # the covariance calibration of carttrack.uncertainty
 
     def key(self) -> dict:
         from .config import CONFIG_CLASSES, config_hash, load_config
         cfg = config_hash(load_config(self.tracker, self.config_path)) if self.tracker in CONFIG_CLASSES else None
-        return {"tracker": self.tracker, "config": cfg, "format": self.fmt, "every": self.every, "seed": self.seed}
+        return {"tracker": self.tracker, "config": cfg, "format": self.fmt, "every": self.every, "seed": self.seed,
+                "calibrate_covariance": self.calibrate_covariance}
 
 
 def read_manifest(path: str | Path) -> list[Item]:
@@ -214,7 +216,8 @@ class BatchWorker:
         set_threads(threads)
         t0 = time.perf_counter()
         self.map = StoreMap.load(map_path)
-        self.runner = MapRunner(self.map, Path(cache_dir) if cache_dir else None, settings.seed, threads=threads)
+        self.runner = MapRunner(self.map, Path(cache_dir) if cache_dir else None, settings.seed, threads=threads,
+                                calibrate_covariance=settings.calibrate_covariance)
         self.runner.warm_up(settings.tracker, settings.config_path)  # imports and the ONNX session now, not in the first video
         self.load_s = time.perf_counter() - t0
         self.out_dir = Path(out_dir)

@@ -58,13 +58,6 @@ def _verify_args(p: argparse.ArgumentParser, compare: bool = False) -> None:
                             "(with odometry named ...+odom+TRACKER)")
 
 
-def _covariance_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--no-calibrate-covariance", action="store_true",
-                   help="keep the tracker's own per-frame covariance (by default it is calibrated: a position "
-                        "and heading scale and floor fitted so that the reference videos' runs, each tracked "
-                        "against the other reference videos, have nominal 68 %%/95 %% coverage)")
-
-
 def build_parser() -> argparse.ArgumentParser:
     from .localizers.registry import LOCALIZER_NAMES
     from .methods import TRACKER_OPTIONS
@@ -91,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size of the built-in synthetic store used when no dataset is given")
     cli_maps.add_run_options(p)  # storemap (issue 14): --map, --frames, --every, --format
     _verify_args(p)
-    _covariance_arg(p)
+    cli_maps.add_covariance_arg(p)
     _common(p)
 
     p = sub.add_parser("evaluate", help="leave-one-video-out over the labelled videos")
@@ -104,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config-dir", type=Path, default=None, help="folder of TRACKER.toml configs")
     p.add_argument("--no-plots", action="store_true")
     _verify_args(p, compare=True)
-    _covariance_arg(p)
+    cli_maps.add_covariance_arg(p)
     _common(p)
 
     p = sub.add_parser("smooth", help="track the per-frame predictions of any localizer (a CSV)")

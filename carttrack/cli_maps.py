@@ -32,6 +32,13 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     add_format(p)
 
 
+def add_covariance_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-calibrate-covariance", action="store_true",
+                   help="keep the tracker's own per-frame covariance (by default it is calibrated: a position "
+                        "and heading scale and floor fitted so that the reference videos' runs, each tracked "
+                        "against the other reference videos, have nominal 68 %%/95 %% coverage)")
+
+
 def add_format(p: argparse.ArgumentParser, what: str = "trajectory file") -> None:
     p.add_argument("--format", choices=("csv", "tum"), default="csv",
                    help=f"{what} format: csv (carttrack's, default) or tum (timestamp tx ty tz qx qy qz qw, for evo)")
@@ -68,6 +75,7 @@ def add_parsers(sub, common, verify_args, tracker_names, default_tracker) -> Non
     p.add_argument("--config", type=Path, default=None, help="tracker config TOML")
     p.add_argument("--every", type=positive_int, default=1, help="keep every N-th frame of each video (default 1)")
     add_format(p, "per-video trajectory")
+    add_covariance_arg(p)
     common(p, data=False)
 
 
@@ -192,7 +200,8 @@ def cmd_batch(args, check_outputs, check_tracker_options) -> int:
     if args.in_process and (args.address or args.workers):
         raise CarttrackError("--in-process runs without Ray: --address and --workers do not apply")
     items = read_manifest(args.manifest)
-    settings = Settings(args.tracker, args.config, args.format, args.every, args.seed)
+    settings = Settings(args.tracker, args.config, args.format, args.every, args.seed,
+                        calibrate_covariance=not args.no_calibrate_covariance)
     res = run_batch(items, args.map, args.out_dir, settings, cache, args.workers, args.address, args.in_process,
                     progress=not args.no_progress, threads=args.threads)
     counts = {s: sum(r["status"] == s for r in res.rows) for s in ("ok", "skipped", "failed")}

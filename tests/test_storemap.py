@@ -464,6 +464,14 @@ def test_batch_in_process_resume_and_failures(store, tmp_path, monkeypatch, caps
     rows = {r["id"]: r for r in _rows(out / "summary.csv")}
     assert rows["v3"]["status"] == "ok" and rows["v3b"]["status"] == "skipped"
     assert (out / "v3.csv").read_bytes() == a.read_bytes()
+    # the tracker's own covariance: another run (not skipped), equal to run's with the same flag
+    assert main(argv + ["--no-calibrate-covariance"]) == 1
+    rows = {r["id"]: r for r in _rows(out / "summary.csv")}
+    assert rows["v3"]["status"] == "ok" and rows["v3b"]["status"] == "ok"
+    raw = tmp_path / "raw.csv"
+    assert main(["run", "3", "--data", str(store["ds"]), "--out", str(raw), "--cache", str(store["cache"]),
+                 "--no-progress", "--no-calibrate-covariance"]) == 0
+    assert (out / "v3.csv").read_bytes() == raw.read_bytes()  # (this tiny map has too few frames to fit one)
     # labels: errors in the summary
     m2 = _manifest(store, tmp_path, [("v3", store["frames"], truth)])
     assert main(["batch", str(m2), "--map", str(store["map"]), "--out-dir", str(tmp_path / "o2"), "--cache",
@@ -636,3 +644,24 @@ def test_calibration_pairs_with_odometry_round_trip():
     np.testing.assert_array_equal(back.odometry.dtheta_rad, od.dtheta_rad)
     np.testing.assert_array_equal(back.odometry.sigma_dir_rad, od.sigma_dir_rad)
     assert back.odometry.source == "vo" and bv is v
+
+
+def test_batch_passes_the_covariance_setting_to_the_runner(monkeypatch):
+    """--no-calibrate-covariance reaches the MapRunner of every worker and keys the record."""
+    import carttrack.batch as B
+    import carttrack.maprun as MR
+    import carttrack.storemap as SM
+    seen = {}
+
+    class FakeRunner:
+        def __init__(self, smap, cache_dir, seed, threads=None, calibrate_covariance=True):
+            seen["calibrate_covariance"] = calibrate_covariance
+
+        def warm_up(self, tracker, config_path):
+            pass
+
+    monkeypatch.setattr(MR, "MapRunner", FakeRunner)
+    monkeypatch.setattr(SM.StoreMap, "load", staticmethod(lambda path: object()))
+    B.BatchWorker("m.ctmap", "out", B.Settings(calibrate_covariance=False))
+    assert seen == {"calibrate_covariance": False}
+    assert B.Settings().key() != B.Settings(calibrate_covariance=False).key()
