@@ -325,10 +325,17 @@ def test_trackers_are_plausible_where_top1_is_not(store, ctx):
 # --- causality ---------------------------------------------------------------------------------
 
 def _prefix(meas: Measurements, m: int) -> Measurements:
-    """The first m frames of a sequence."""
-    return Measurements(meas.names[:m], meas.t_s[:m].copy(), meas.pos_m[:m].copy(), meas.heading_rad[:m].copy(),
-                        meas.score[:m].copy(), meas.valid[:m].copy(), None if meas.cov is None else meas.cov[:m].copy(),
-                        None if meas.ref_index is None else meas.ref_index[:m].copy(), meas.source)
+    """The first m frames of a sequence (and of its odometry)."""
+    import dataclasses
+    od = meas.odometry
+    if od is not None:
+        od = dataclasses.replace(od, dtheta_rad=od.dtheta_rad[:m].copy(), sigma_theta_rad=od.sigma_theta_rad[:m].copy(),
+                                 dpos_m=od.dpos_m[:m].copy(), sigma_xy_m=od.sigma_xy_m[:m].copy(),
+                                 dir_rad=od.dir_rad[:m].copy(), sigma_dir_rad=od.sigma_dir_rad[:m].copy())
+    out = Measurements(meas.names[:m], meas.t_s[:m].copy(), meas.pos_m[:m].copy(), meas.heading_rad[:m].copy(),
+                       meas.score[:m].copy(), meas.valid[:m].copy(), None if meas.cov is None else meas.cov[:m].copy(),
+                       None if meas.ref_index is None else meas.ref_index[:m].copy(), meas.source)
+    return out if od is None else dataclasses.replace(out, odometry=od)
 
 
 def _altered_future(meas: Measurements, m: int, rng) -> Measurements:
@@ -354,6 +361,39 @@ def test_pf_output_at_t_depends_on_no_later_frame(store, ctx):
     np.testing.assert_array_equal(full.heading_rad[:m], cut.heading_rad)
     np.testing.assert_array_equal(full.pos_m[:m], alt.pos_m[:m])
     assert np.abs(full.pos_m[m:] - alt.pos_m[m:]).max() > 5.0  # the altered frames do reach the filter
+
+
+def _with_odometry(meas: Measurements, od, m: int | None = None, rng=None) -> Measurements:
+    """``meas`` carrying the odometry ``od``; with ``m``: its steps from m on (which need
+    frames from m on) replaced by gross ones: 1 rad each, random directions."""
+    import dataclasses
+    if m is not None:
+        dth, dr = od.dtheta_rad.copy(), od.dir_rad.copy()
+        dth[m:] = 1.0  # a turn-rate jump (a median over the steps around m-1 would move)
+        dr[m:] = np.where(np.isfinite(dr[m:]), rng.uniform(-np.pi, np.pi, len(meas) - m), np.nan)
+        od = dataclasses.replace(od, dtheta_rad=dth, dir_rad=dr)
+    return dataclasses.replace(meas, odometry=od)
+
+
+def test_pf_with_odometry_depends_on_no_later_frame(store, ctx):
+    """Causal with odometry too: the odometry steps from frame m on (the steps into the
+    frames from m on) cannot change the filter's estimate of any frame before m, whatever
+    the motion model does with odometry (e.g. comparing a step with its neighbours)."""
+    from simulate import simulate_odometry
+    rng = np.random.default_rng(23)
+    tr = simulate_trajectory(store, 160, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.1)
+    od, _ = simulate_odometry(tr, rng)
+    m = 90
+    pf = make_tracker("pf", ctx)
+    full = pf.track(_with_odometry(meas, od))
+    cut = pf.track(_prefix(_with_odometry(meas, od), m))
+    alt = pf.track(_with_odometry(meas, od, m, rng))
+    np.testing.assert_array_equal(full.pos_m[:m], cut.pos_m)
+    np.testing.assert_array_equal(full.heading_rad[:m], cut.heading_rad)
+    np.testing.assert_array_equal(full.pos_m[:m], alt.pos_m[:m])
+    np.testing.assert_array_equal(full.heading_rad[:m], alt.heading_rad[:m])
+    assert np.abs(angle_diff_rad(full.heading_rad[m:], alt.heading_rad[m:])).max() > 0.1  # the altered steps count
 
 
 def test_fixedlag_output_at_t_depends_on_no_frame_beyond_t_plus_lag(store, ctx):
