@@ -34,20 +34,28 @@ exactly). Where a step has odometry:
   ``sigma_xy_m``) replaces the speed and the lateral drift; a direction ``dir_rad``
   alone (visual odometry: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
-* robustness (odometry fails: a wrong match, a moving crowd): the particle filter
-  propagates ``odometry_outlier_prob`` of its particles with the blind model (a
+* robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
+  change departs from the median of its neighbours' (``SPIKE_WINDOW`` steps on each
+  side) by more than ``odometry_max_jerk_deg`` is taken for a failure and left to the
+  blind model, for every tracker (:func:`odometry_spikes`, :meth:`CartMotionModel.steps`):
+  a cart's turn rate is continuous, the labelled reference steps jerk by more than 8
+  degrees in at most 0.33 % of the steps of any EgoCart video, while 37-100 % of the
+  visual-odometry steps that do are failures (more than 3 degrees off); the particle
+  filter propagates ``odometry_outlier_prob`` of its particles with the blind model (a
   mixture proposal: the blind particles survive a wrong step, the weights decide);
   the smoothers add odometry as a separate robust factor
-  (:meth:`CartMotionModel.odometry_between`) next to the blind between factor and
-  leave it out where it disagrees with the estimate by more than
-  ``odometry_gate_sigmas`` (:meth:`CartMotionModel.odometry_consistent`); the UKF
-  predicts with odometry and falls back to the blind prediction when no candidate
-  passes its gate after the odometry prediction but one does after the blind one.
+  (:meth:`CartMotionModel.odometry_between`, Cauchy kernel) next to the blind between
+  factor, optionally left out where it disagrees with the estimate by more than
+  ``odometry_gate_sigmas`` (:meth:`CartMotionModel.odometry_consistent`; off by
+  default: where the estimate follows wrong candidates the gate dropped exactly the
+  right odometry that would hold the heading, see evaluation/results_odometry_tracking.md);
+  the UKF predicts with odometry and falls back to the blind prediction when no
+  candidate passes its gate after the odometry prediction but one does after the blind one.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -214,6 +222,40 @@ class OdometryStep:
         return not (self.has_rotation or self.has_displacement or math.isfinite(self.dir_rad))
 
 
+SPIKE_WINDOW = 3  # steps on each side whose median heading change a step is compared with
+
+
+def odometry_spikes(dtheta_rad: np.ndarray, max_jerk_rad: float, window: int = SPIKE_WINDOW) -> np.ndarray:
+    """(N,) bool: the steps whose heading change differs from the median of the known
+    changes of the ``window`` steps on each side (at least two of them) by more than
+    ``max_jerk_rad``; NaN (unknown) steps are never spikes. ``max_jerk_rad <= 0``: none."""
+    x = np.asarray(dtheta_rad, float)
+    n = len(x)
+    if max_jerk_rad <= 0 or n < 3:
+        return np.zeros(n, bool)
+    pad = np.r_[np.full(window, np.nan), x, np.full(window, np.nan)]
+    idx = np.arange(n)[:, None] + np.r_[np.arange(window), np.arange(window + 1, 2 * window + 1)][None, :]
+    nb = pad[idx]  # (N, 2 window): the neighbours, the step itself left out
+    enough = np.isfinite(nb).sum(axis=1) >= 2
+    med = np.nanmedian(np.where(enough[:, None], nb, 0.0), axis=1)  # rows without enough: 0, not used
+    return enough & np.isfinite(x) & (np.abs(wrap_rad(np.where(np.isfinite(x), x, 0.0) - med)) > max_jerk_rad)
+
+
+def reject_spikes(odometry: Odometry | None, max_jerk_rad: float) -> Odometry | None:
+    """``odometry`` with the steps of :func:`odometry_spikes` emptied (rotation, displacement
+    and direction: one failed essential matrix gives all three); the same object when
+    there are none."""
+    if odometry is None:
+        return None
+    bad = odometry_spikes(odometry.dtheta_rad, max_jerk_rad)
+    if not bad.any():
+        return odometry
+    keep = np.where(bad, np.nan, 1.0)
+    return replace(odometry, dtheta_rad=odometry.dtheta_rad * keep, sigma_theta_rad=odometry.sigma_theta_rad * keep,
+                   dpos_m=odometry.dpos_m * keep[:, None], sigma_xy_m=odometry.sigma_xy_m * keep,
+                   dir_rad=odometry.dir_rad * keep, sigma_dir_rad=odometry.sigma_dir_rad * keep)
+
+
 def odometry_steps(odometry: Odometry | None, n: int) -> list[OdometryStep | None]:
     """Per frame the step into it (``None`` where nothing is known, and for frame 0)."""
     if odometry is None:
@@ -238,6 +280,15 @@ class CartMotionModel:
         self.min_heading_sigma_rad = float(min_heading_sigma_rad)
 
     # --- shared pieces ---
+    def clean(self, odometry: Odometry | None) -> Odometry | None:
+        """The odometry every tracker uses: spikes (:func:`odometry_spikes`, beyond
+        ``odometry_max_jerk_deg``) emptied."""
+        return reject_spikes(odometry, math.radians(self.cfg.odometry_max_jerk_deg))
+
+    def steps(self, odometry: Odometry | None, n: int) -> list[OdometryStep | None]:
+        """Per frame the step into it (:func:`odometry_steps`) of the cleaned odometry."""
+        return odometry_steps(self.clean(odometry), n)
+
     def split_dt(self, dt: float) -> tuple[float, float]:
         return split_dt(dt, self.cfg)
 
@@ -352,9 +403,11 @@ class CartMotionModel:
         displacement within as many ``sqrt(sigma_xy^2 + jitter^2 + slack_m^2)``, a
         direction (where the estimate moved at least 0.1 m) within as many of
         ``sqrt(sigma_dir^2 + gate_slack^2)``. A step that fails is left to the blind
-        model (failure detection)."""
+        model (failure detection). ``odometry_gate_sigmas = 0``: no gate (every step agrees)."""
         cfg = self.cfg
         k = cfg.odometry_gate_sigmas
+        if k <= 0:
+            return True
         slack = math.radians(cfg.odometry_gate_slack_deg)
         if step.has_rotation:
             if abs(float(wrap_rad(rel[2] - step.dtheta_rad))) > k * math.hypot(step.sigma_theta_rad, slack):

@@ -63,7 +63,7 @@ from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
-from .motion import CartMotionModel, OdometryStep, odometry_steps
+from .motion import CartMotionModel, OdometryStep
 from .pf import ParticleFilter, PFResult
 from .sequence import candidate_sequence, sequence_poses
 
@@ -325,7 +325,7 @@ class PFSequenceStart:
         if sc.sequence_start and len(measurements) > 1:
             chosen = candidate_sequence(terms, measurements.t_s, self.cfg.motion, sc.sequence_break_prob,
                                         self.log_floor_density, math.radians(sc.min_heading_sigma_deg),
-                                        odometry=measurements.odometry)
+                                        odometry=self.pf.motion.clean(measurements.odometry))
             out["sequence"] = sequence_poses(terms, chosen, measurements.t_s)
         return out, pf
 
@@ -355,7 +355,7 @@ class SmootherTracker:
 
     def factors(self, measurements: Measurements, terms: FrameTerms) -> "_Factors":
         return _Factors(self.cfg, terms, measurements.t_s, self.motion,
-                        odometry_steps(measurements.odometry, len(measurements)))
+                        self.motion.steps(measurements.odometry, len(measurements)))
 
     def _extra(self, **kw) -> dict:
         return {"tracker": self.name, "config_hash": self.config_hash, "seed": self.seed,

@@ -33,7 +33,7 @@ from ..config import UKFConfig, config_hash
 from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .measurement_models import MeasurementModel
-from .motion import CartMotionModel, odometry_steps
+from .motion import CartMotionModel
 
 
 def residual_x(a, b):
@@ -135,7 +135,7 @@ class UKFTracker:
         cov = np.zeros((n, 3, 3))
         used = np.full(n, -1)
         dts = frame_dt(meas.t_s)
-        steps = odometry_steps(measurements.odometry, n)
+        steps = self.motion.steps(measurements.odometry, n)
         odom_used = np.zeros(n, bool)
         f = None
         since = 0.0
