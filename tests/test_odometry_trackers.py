@@ -126,9 +126,11 @@ def test_odometry_steps_and_the_blind_path():
     mean, cov = mm.odometry_between(1 / 3, step, 0.6)
     np.testing.assert_allclose(mean, [0.2, 0.0, 0.5])
     assert cov[0, 0] > 100 * cov[1, 1]  # the length along the direction is left to the motion model
-    assert mm.odometry_consistent(step, np.array([0.2, 0.0, 0.5]))
-    assert not mm.odometry_consistent(step, np.array([0.2, 0.0, 0.9]))
-    assert not mm.odometry_consistent(step, np.array([0.0, 0.2, 0.5]))  # moved sideways, not ahead
+    assert mm.odometry_consistent(step, np.array([0.2, 0.0, 0.9]))  # no gate by default
+    gated = CartMotionModel(MotionConfig(odometry_gate_sigmas=4.0))
+    assert gated.odometry_consistent(step, np.array([0.2, 0.0, 0.5]))
+    assert not gated.odometry_consistent(step, np.array([0.2, 0.0, 0.9]))
+    assert not gated.odometry_consistent(step, np.array([0.0, 0.2, 0.5]))  # moved sideways, not ahead
 
 
 # --- no pull at the ends ----------------------------------------------------------------------------
@@ -181,3 +183,63 @@ def test_no_pull_at_the_ends(name, kind, tmp_path):
     assert e[0] <= first * mid and e[-1] <= last * mid, (name, kind, e[0], e[-1], mid)
     # (the fixed-lag smoother's first steps use the causal PF's speed, still its initial guess there)
     assert min(e0[0], e0[-1]) > 5.0 * mid  # the test sees the pull when it is there
+
+
+# --- odometry failures: spikes, and no gate at the estimate ------------------------------------------
+
+def test_odometry_spikes_are_rejected():
+    """A step turning more than odometry_max_jerk_deg away from its neighbours' median is a
+    failure: its direction is dropped and its heading change becomes the neighbours'
+    median with std max_jerk / 3; a smooth turn, unknown steps and the first step are
+    not touched; 0 turns the test off."""
+    from carttrack.trackers.motion import odometry_spikes, reject_spikes
+    n = 40
+    turn = np.radians(np.r_[np.zeros(10), np.linspace(0, 6, 10), np.full(10, 6.0), np.linspace(6, 0, 10)])
+    th = turn.copy()
+    th[0] = np.nan
+    th[25] += math.radians(20)   # a failure in the middle of a turn
+    th[5] -= math.radians(9)     # and one on a straight
+    th[33] = np.nan              # an unknown step
+    jerk = math.radians(8)
+    bad = odometry_spikes(th, jerk)
+    assert np.flatnonzero(bad).tolist() == [5, 25]
+    assert not odometry_spikes(th, 0.0).any()
+    assert not odometry_spikes(turn[1:], jerk).any()  # a smooth turn of up to 6 deg per step
+    sig = np.where(np.isfinite(th), 0.01, np.nan)
+    d = np.where(np.isfinite(th), 0.1, np.nan)
+    od = Odometry(th, sig, np.full((n, 2), np.nan), np.full(n, np.nan), d, sig)
+    clean = reject_spikes(od, jerk)
+    assert not clean.has_direction[[5, 25]].any()
+    np.testing.assert_allclose(np.degrees(clean.dtheta_rad[[5, 25]]), [0.0, 6.0])
+    np.testing.assert_allclose(clean.sigma_theta_rad[[5, 25]], jerk / 3)
+    keep = np.isfinite(th) & ~bad
+    np.testing.assert_array_equal(clean.dtheta_rad[keep], od.dtheta_rad[keep])
+    assert reject_spikes(od, 0.0) is od and reject_spikes(None, jerk) is None
+    mm = CartMotionModel(MotionConfig())
+    steps = mm.steps(od, n)
+    assert steps[25].has_rotation and not math.isfinite(steps[25].dir_rad) and steps[0] is None
+    assert steps[6].dtheta_rad == pytest.approx(th[6])
+    assert CartMotionModel(MotionConfig(odometry_max_jerk_deg=0.0)).steps(od, n)[25].dtheta_rad == pytest.approx(th[25])
+
+
+def test_the_smoother_keeps_right_odometry_where_the_candidates_turn_away(store, ctx, tmp_path):
+    """On 60 frames every candidate faces 30-150 degrees off the truth, a new way each
+    frame (right place, references that passed there facing elsewhere): only the odometry
+    holds the heading there. Gating the odometry at the estimate (the earlier default,
+    odometry_gate_sigmas = 4) let the estimate jump with the candidates and dropped the
+    very steps that disagreed; without the gate (the default) the heading stays."""
+    rng = np.random.default_rng(41)
+    tr = simulate_trajectory(store, 240, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.0, sigma_heading_rad=math.radians(5))
+    head = meas.heading_rad.copy()
+    off = np.radians(rng.uniform(30, 150, (60, 1))) * rng.choice([-1.0, 1.0], (60, 1))
+    head[90:150] += off + math.radians(5) * rng.standard_normal(head[90:150].shape)
+    meas = dataclasses.replace(meas, heading_rad=head, odometry=simulate_odometry(tr, np.random.default_rng(3))[0])
+    out = {}
+    for k in (4.0, 0.0):
+        p = tmp_path / f"gate{k:g}.toml"
+        p.write_text(f"[motion]\nodometry_gate_sigmas = {k}\n")
+        t = make_tracker("smoother", dataclasses.replace(ctx, config_path=p))
+        out[k] = errors(t.track(meas), tr)[1][90:150].mean()  # mean heading error (deg) on those frames
+    assert out[0.0] < 10.0, out
+    assert out[0.0] < 0.5 * out[4.0], out

@@ -36,8 +36,9 @@ exactly). Where a step has odometry:
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
   change departs from the median of its neighbours' (``SPIKE_WINDOW`` steps on each
-  side) by more than ``odometry_max_jerk_deg`` is taken for a failure and left to the
-  blind model, for every tracker (:func:`odometry_spikes`, :meth:`CartMotionModel.steps`):
+  side) by more than ``odometry_max_jerk_deg`` is taken for a failure, for every tracker
+  (:func:`odometry_spikes`, :func:`reject_spikes`, :meth:`CartMotionModel.steps`): its
+  direction is dropped and its heading change becomes the neighbours' median, loosely:
   a cart's turn rate is continuous, the labelled reference steps jerk by more than 8
   degrees in at most 0.33 % of the steps of any EgoCart video, while 37-100 % of the
   visual-odometry steps that do are failures (more than 3 degrees off); the particle
@@ -225,6 +226,17 @@ class OdometryStep:
 SPIKE_WINDOW = 3  # steps on each side whose median heading change a step is compared with
 
 
+def _neighbour_median(x: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per step the median of the known values of the ``window`` steps on each side (the
+    step itself left out) and whether there are at least two of them."""
+    n = len(x)
+    pad = np.r_[np.full(window, np.nan), x, np.full(window, np.nan)]
+    idx = np.arange(n)[:, None] + np.r_[np.arange(window), np.arange(window + 1, 2 * window + 1)][None, :]
+    nb = pad[idx]  # (N, 2 window)
+    enough = np.isfinite(nb).sum(axis=1) >= 2
+    return np.nanmedian(np.where(enough[:, None], nb, 0.0), axis=1), enough  # rows without enough: 0, unused
+
+
 def odometry_spikes(dtheta_rad: np.ndarray, max_jerk_rad: float, window: int = SPIKE_WINDOW) -> np.ndarray:
     """(N,) bool: the steps whose heading change differs from the median of the known
     changes of the ``window`` steps on each side (at least two of them) by more than
@@ -233,25 +245,27 @@ def odometry_spikes(dtheta_rad: np.ndarray, max_jerk_rad: float, window: int = S
     n = len(x)
     if max_jerk_rad <= 0 or n < 3:
         return np.zeros(n, bool)
-    pad = np.r_[np.full(window, np.nan), x, np.full(window, np.nan)]
-    idx = np.arange(n)[:, None] + np.r_[np.arange(window), np.arange(window + 1, 2 * window + 1)][None, :]
-    nb = pad[idx]  # (N, 2 window): the neighbours, the step itself left out
-    enough = np.isfinite(nb).sum(axis=1) >= 2
-    med = np.nanmedian(np.where(enough[:, None], nb, 0.0), axis=1)  # rows without enough: 0, not used
+    med, enough = _neighbour_median(x, window)
     return enough & np.isfinite(x) & (np.abs(wrap_rad(np.where(np.isfinite(x), x, 0.0) - med)) > max_jerk_rad)
 
 
 def reject_spikes(odometry: Odometry | None, max_jerk_rad: float) -> Odometry | None:
-    """``odometry`` with the steps of :func:`odometry_spikes` emptied (rotation, displacement
-    and direction: one failed essential matrix gives all three); the same object when
-    there are none."""
+    """``odometry`` with the measurements of the steps of :func:`odometry_spikes` rejected:
+    one failed essential matrix gives a wrong rotation and direction, so the direction
+    (and any displacement) is dropped, and the heading change becomes what the cart's
+    continuous turn rate says, the median of the neighbours' (:func:`odometry_spikes`),
+    with the std ``max_jerk_rad / 3`` (a true jerk beyond the threshold is a 3-sigma
+    event): tighter than the blind model's random walk and spins, which would let the
+    heading go wherever the candidates say. The same object when there are none."""
     if odometry is None:
         return None
     bad = odometry_spikes(odometry.dtheta_rad, max_jerk_rad)
     if not bad.any():
         return odometry
+    med, _ = _neighbour_median(odometry.dtheta_rad, SPIKE_WINDOW)
     keep = np.where(bad, np.nan, 1.0)
-    return replace(odometry, dtheta_rad=odometry.dtheta_rad * keep, sigma_theta_rad=odometry.sigma_theta_rad * keep,
+    return replace(odometry, dtheta_rad=np.where(bad, med, odometry.dtheta_rad),
+                   sigma_theta_rad=np.where(bad, max_jerk_rad / 3.0, odometry.sigma_theta_rad),
                    dpos_m=odometry.dpos_m * keep[:, None], sigma_xy_m=odometry.sigma_xy_m * keep,
                    dir_rad=odometry.dir_rad * keep, sigma_dir_rad=odometry.sigma_dir_rad * keep)
 
@@ -281,8 +295,8 @@ class CartMotionModel:
 
     # --- shared pieces ---
     def clean(self, odometry: Odometry | None) -> Odometry | None:
-        """The odometry every tracker uses: spikes (:func:`odometry_spikes`, beyond
-        ``odometry_max_jerk_deg``) emptied."""
+        """The odometry every tracker uses: its spikes (:func:`odometry_spikes`, beyond
+        ``odometry_max_jerk_deg``) rejected (:func:`reject_spikes`)."""
         return reject_spikes(odometry, math.radians(self.cfg.odometry_max_jerk_deg))
 
     def steps(self, odometry: Odometry | None, n: int) -> list[OdometryStep | None]:
