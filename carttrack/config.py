@@ -191,6 +191,7 @@ class UKFSection:
     kappa: float = 0.0                   # MerweScaledSigmaPoints kappa
     gate_chi2: float = positive(16.27)  # Mahalanobis gate (chi-square, 3 dof; 16.27 = 99.9%)
     reset_after_s: float = positive(2.0)  # no gated measurement for this long: re-initialise at the top-1 candidate
+    reset_min_inlier_prob: float = between(0.9, 0, 1)  # ... at the first frame whose P(some candidate is right) is at least this
     init_sigma_m: float = positive(1.0)  # initial position std
     init_sigma_heading_deg: float = positive(20.0)  # initial heading std
     init_sigma_speed_mps: float = positive(0.5)  # initial speed std

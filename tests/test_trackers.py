@@ -239,6 +239,27 @@ def test_ukf_picks_nearest_candidate_in_gate(store, ctx):
     assert pos_err(traj, tr)[50:60].max() < 1.0
 
 
+def test_ukf_resets_only_on_a_confident_frame(store, ctx, tmp_path):
+    """On 30 frames the candidates are random reference poses with low scores (a failing
+    retrieval): the UKF coasts through them instead of re-initialising at a top-1 that is
+    a guess (ukf.reset_min_inlier_prob; 0 = the earlier rule, reset on any frame)."""
+    rng = np.random.default_rng(12)
+    tr = simulate_trajectory(store, 200, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.0)
+    pos, head, score = meas.pos_m.copy(), meas.heading_rad.copy(), meas.score.copy()
+    j = rng.integers(0, len(store.ref_pos_m), (30, meas.k))
+    pos[120:150], head[120:150] = store.ref_pos_m[j], store.ref_heading_rad[j]
+    score[120:150] = np.sort(0.80 + 0.01 * rng.standard_normal((30, meas.k)), axis=1)[:, ::-1]
+    m2 = Measurements(meas.names, meas.t_s, pos, head, score, meas.valid, None, None, "x")
+    old = tmp_path / "ukf.toml"
+    old.write_text("[ukf]\nreset_min_inlier_prob = 0.0\n")
+    e_new = pos_err(make_tracker("ukf", ctx).track(m2), tr)[120:150]
+    e_old = pos_err(make_tracker("ukf", StoreContext(ctx.ref_pos_m, ctx.ref_heading_rad, ctx.calibration, old, 0))
+                    .track(m2), tr)[120:150]
+    assert e_old.max() > 5.0, e_old.max()  # reset at a random reference
+    assert e_new.mean() < 0.5 * e_old.mean(), (e_new.mean(), e_old.mean())
+
+
 # --- measurement models ----------------------------------------------------------------------
 
 def test_calibration_recovers_scales(store):

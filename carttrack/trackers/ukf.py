@@ -11,7 +11,11 @@ the smallest Mahalanobis distance ``y' S^-1 y`` to the predicted measurement (``
 from the unscented transform plus the candidate's noise) is used if it is inside the
 chi-square gate ``ukf.gate_chi2``; when none is, the frame is predict-only. After
 ``ukf.reset_after_s`` seconds without a gated measurement the filter re-initialises
-at the frame's top-1 candidate (the only recovery a unimodal filter has).
+at the top-1 candidate of the first frame whose inlier probability (the calibrated
+``pi_in`` of :mod:`carttrack.trackers.measurement_models`) is at least
+``ukf.reset_min_inlier_prob`` (the only recovery a unimodal filter has; re-initialising
+on a frame whose candidates are a guess, e.g. while the retrieval fails at the end of
+video 0, put the filter 14-19 m off until the next reset).
 Measurement noise: the calibrated inlier sigmas (retrieval) or the candidate's own
 covariance times the calibrated ``cov_scale``.
 
@@ -137,6 +141,8 @@ class UKFTracker:
         dts = frame_dt(meas.t_s)
         steps = self.motion.steps(measurements.odometry, n)
         odom_used = np.zeros(n, bool)
+        _, log_out = self.model.log_weights(meas)
+        confident = -np.expm1(log_out) >= u.reset_min_inlier_prob  # pi_in = 1 - exp(log(1 - pi_in))
         f = None
         since = 0.0
         for i in range(n):
@@ -174,7 +180,7 @@ class UKFTracker:
                     since = 0.0
                 else:
                     since += dt
-                    if since >= u.reset_after_s:
+                    if since >= u.reset_after_s and confident[i]:
                         f = self._new_filter(meas, i)
                         used[i] = 0
                         since = 0.0
