@@ -95,7 +95,7 @@ class MotionConfig:
     smoother_speed_sigma_mps: float = positive(0.45)  # smoother (no speed state): std of the forward step per second
     odometry_outlier_prob: float = between(0.1, 0.0, 1.0)  # odometry: share of particles propagated blind each step (robust to a wrong step)
     odometry_gate_sigmas: float = non_negative(0.0)  # odometry: a step further than this many sigmas from the estimate is left out (0: no gate)
-    odometry_max_jerk_deg: float = non_negative(8.0)  # odometry: a step turning this much more or less than its neighbours (median) is a failure (0: off)
+    odometry_max_jerk_deg: float = non_negative(8.0)  # odometry (smoothers, UKF): a step turning this much more or less than its neighbours (median) is a failure (0: off)
     odometry_gate_slack_deg: float = non_negative(3.0)  # odometry: angle added (in quadrature) to its sigmas in that gate
     odometry_gate_slack_m: float = non_negative(0.3)  # odometry: distance added (in quadrature) to a metric step's sigma in that gate
     odometry_robust_k: float = positive(2.0)  # odometry: Cauchy kernel width of the smoothers' odometry factors, in sigmas

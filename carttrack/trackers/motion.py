@@ -36,9 +36,13 @@ exactly). Where a step has odometry:
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
   change departs from the median of its neighbours' (``SPIKE_WINDOW`` steps on each
-  side) by more than ``odometry_max_jerk_deg`` is taken for a failure, for every tracker
-  (:func:`odometry_spikes`, :func:`reject_spikes`, :meth:`CartMotionModel.steps`): its
-  direction is dropped and its heading change becomes the neighbours' median, loosely:
+  side) by more than ``odometry_max_jerk_deg`` is taken for a failure by the smoothers,
+  their sequence start and the UKF (:func:`odometry_spikes`, :func:`reject_spikes`,
+  :meth:`CartMotionModel.steps`): its direction is dropped and its heading change becomes
+  the neighbours' median, loosely (the particle filter on its own keeps the raw steps:
+  its mixture proposal below already survives a wrong step, and a true sharp turn
+  replaced by the median cost it heading on the synthetic store's corners; the particle
+  filter that starts a smoother runs on the smoother's cleaned odometry):
   a cart's turn rate is continuous, the labelled reference steps jerk by more than 8
   degrees in at most 0.33 % of the steps of any EgoCart video, while 37-100 % of the
   visual-odometry steps that do are failures (more than 3 degrees off); the particle
@@ -295,8 +299,8 @@ class CartMotionModel:
 
     # --- shared pieces ---
     def clean(self, odometry: Odometry | None) -> Odometry | None:
-        """The odometry every tracker uses: its spikes (:func:`odometry_spikes`, beyond
-        ``odometry_max_jerk_deg``) rejected (:func:`reject_spikes`)."""
+        """The odometry the smoothers and the UKF use: its spikes (:func:`odometry_spikes`,
+        beyond ``odometry_max_jerk_deg``) rejected (:func:`reject_spikes`)."""
         return reject_spikes(odometry, math.radians(self.cfg.odometry_max_jerk_deg))
 
     def steps(self, odometry: Odometry | None, n: int) -> list[OdometryStep | None]:

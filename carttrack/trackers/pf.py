@@ -37,7 +37,7 @@ from .common import frame_dt
 from .initiator import CandidateInitiator, Initiator
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
-from .motion import CartMotionModel
+from .motion import CartMotionModel, odometry_steps
 from .resampler import SystematicResampler, legacy_stream
 
 
@@ -159,7 +159,7 @@ class ParticleFilter:
         log_p = -math.log(P)
         stats = _PoseStats(pos, head, cov, speed, P)
         resample = SystematicResampler(legacy_stream(int(rng.integers(0, 2 ** 32))))
-        steps = self.motion.steps(meas.odometry, n)
+        steps = odometry_steps(meas.odometry, n)
         X = self.initiator.initial(terms, rng=rng, meas=meas)
         logw = np.full(P, log_p)
         for i in range(n):

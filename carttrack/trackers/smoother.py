@@ -306,6 +306,14 @@ class SmoothResult:
     objective: float           # negative log posterior (SmootherTracker.objective)
 
 
+def cleaned(measurements: Measurements, motion: CartMotionModel) -> Measurements:
+    """``measurements`` with the odometry the smoothers use (:meth:`CartMotionModel.clean`:
+    spikes rejected), for the particle filter that starts them: a start that followed the
+    odometry's spikes would lie in another basin than the graph's own factors."""
+    od = motion.clean(measurements.odometry)
+    return measurements if od is measurements.odometry else replace(measurements, odometry=od)
+
+
 class PFSequenceStart:
     """The smoother's start (``smoother.sequence_start``): the causal particle filter's
     trajectory (run with the same measurements and odometry) and the most likely
@@ -319,7 +327,7 @@ class PFSequenceStart:
         self.log_floor_density = float(log_floor_density)
 
     def __call__(self, measurements: Measurements, terms: FrameTerms) -> tuple[dict[str, np.ndarray], PFResult]:
-        pf = self.pf.run(measurements, terms)
+        pf = self.pf.run(cleaned(measurements, self.pf.motion), terms)
         out = {"pf": np.column_stack([pf.pos_m, pf.heading_rad])}
         sc = self.cfg.smoother
         if sc.sequence_start and len(measurements) > 1:
@@ -483,7 +491,7 @@ class FixedLagSmootherTracker(SmootherTracker):
         n = len(measurements)
         fl = self.cfg.fixedlag
         terms = self.model.prepare(measurements)
-        pf = self.pf.run(measurements, terms)
+        pf = self.pf.run(cleaned(measurements, self.pf.motion), terms)
         src = f"{measurements.source}/fixedlag-{self.config_hash}"
         if n == 0:
             return Trajectory(measurements.names, measurements.t_s.copy(), pf.pos_m, pf.heading_rad, pf.cov,
