@@ -243,3 +243,21 @@ def test_the_smoother_keeps_right_odometry_where_the_candidates_turn_away(store,
         out[k] = errors(t.track(meas), tr)[1][90:150].mean()  # mean heading error (deg) on those frames
     assert out[0.0] < 10.0, out
     assert out[0.0] < 0.5 * out[4.0], out
+
+
+def test_the_smoothers_start_runs_on_the_cleaned_odometry():
+    """The particle filter that starts a smoother sees the smoother's odometry (spikes
+    rejected); measurements without spikes pass through as they are."""
+    from carttrack.trackers.smoother import cleaned
+    n = 20
+    th = np.r_[np.nan, np.zeros(n - 1)]
+    th[10] = math.radians(30)
+    sig = np.where(np.isfinite(th), 0.01, np.nan)
+    od = Odometry(th, sig, np.full((n, 2), np.nan), np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan))
+    meas = Measurements([f"f{i}" for i in range(n)], np.arange(n) / 3.0, np.zeros((n, 1, 2)), np.zeros((n, 1)),
+                        np.ones((n, 1)), np.ones((n, 1), bool), None, None, "x", odometry=od)
+    mm = CartMotionModel(MotionConfig())
+    c = cleaned(meas, mm)
+    assert c.odometry.dtheta_rad[10] == pytest.approx(0.0) and c.odometry is not od
+    flat = dataclasses.replace(meas, odometry=mm.clean(od))
+    assert cleaned(flat, mm) is flat
