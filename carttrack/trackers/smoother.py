@@ -63,7 +63,7 @@ from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .map_prior import MapPrior
 from .measurement_models import FrameTerms, MeasurementModel
-from .motion import CartMotionModel, OdometryStep, odometry_steps
+from .motion import CartMotionModel, OdometryStep
 from .pf import ParticleFilter, PFResult
 from .sequence import candidate_sequence, sequence_poses
 
@@ -320,6 +320,14 @@ class SmoothResult:
     objective: float           # negative log posterior (SmootherTracker.objective)
 
 
+def cleaned(measurements: Measurements, motion: CartMotionModel) -> Measurements:
+    """``measurements`` with the odometry the smoothers use (:meth:`CartMotionModel.clean`:
+    spikes rejected), for the particle filter that starts them: a start that followed the
+    odometry's spikes would lie in another basin than the graph's own factors."""
+    od = motion.clean(measurements.odometry)
+    return measurements if od is measurements.odometry else replace(measurements, odometry=od)
+
+
 class PFSequenceStart:
     """The smoother's start (``smoother.sequence_start``): the causal particle filter's
     trajectory (run with the same measurements and odometry) and the most likely
@@ -333,13 +341,13 @@ class PFSequenceStart:
         self.log_floor_density = float(log_floor_density)
 
     def __call__(self, measurements: Measurements, terms: FrameTerms) -> tuple[dict[str, np.ndarray], PFResult]:
-        pf = self.pf.run(measurements, terms)
+        pf = self.pf.run(cleaned(measurements, self.pf.motion), terms)
         out = {"pf": np.column_stack([pf.pos_m, pf.heading_rad])}
         sc = self.cfg.smoother
         if sc.sequence_start and len(measurements) > 1:
             chosen = candidate_sequence(terms, measurements.t_s, self.cfg.motion, sc.sequence_break_prob,
                                         self.log_floor_density, math.radians(sc.min_heading_sigma_deg),
-                                        odometry=measurements.odometry)
+                                        odometry=self.pf.motion.clean(measurements.odometry))
             out["sequence"] = sequence_poses(terms, chosen, measurements.t_s)
         return out, pf
 
@@ -369,7 +377,7 @@ class SmootherTracker:
 
     def factors(self, measurements: Measurements, terms: FrameTerms) -> "_Factors":
         return _Factors(self.cfg, terms, measurements.t_s, self.motion,
-                        odometry_steps(measurements.odometry, len(measurements)))
+                        self.motion.steps(measurements.odometry, len(measurements)))
 
     def _extra(self, **kw) -> dict:
         return {"tracker": self.name, "config_hash": self.config_hash, "seed": self.seed,
@@ -497,7 +505,7 @@ class FixedLagSmootherTracker(SmootherTracker):
         n = len(measurements)
         fl = self.cfg.fixedlag
         terms = self.model.prepare(measurements)
-        pf = self.pf.run(measurements, terms)
+        pf = self.pf.run(cleaned(measurements, self.pf.motion), terms)
         src = f"{measurements.source}/fixedlag-{self.config_hash}"
         if n == 0:
             return Trajectory(measurements.names, measurements.t_s.copy(), pf.pos_m, pf.heading_rad, pf.cov,
