@@ -55,6 +55,27 @@ class PoseNetConfig:
     weight_decay: float = 0.0
     betas: tuple = BETAS
     val_deg_per_m: float = 10.0
+    # fine-tuning (None: EfficientNet-Lite0 frozen, the head eats the global descriptor)
+    finetune_from: int | None = None  # 15: train the last stage + head conv; 11: the last two stages
+    finetune_lr: float = 1e-4         # Adam lr of the fine-tuned blocks (the head uses ``lr``)
+    reduce_ch: int = 32               # 1x1 conv channels of the spatial head
+    aug_variants: int = 3             # cached augmented variants per image (besides the plain one)
+    aug_scale: float = 0.85
+    aug_jitter: float = 0.2
+    threads: int = 2                  # torch threads while training
+
+
+FINETUNE_KEYS = ("finetune_from", "finetune_lr", "reduce_ch", "aug_variants", "aug_scale", "aug_jitter", "threads")
+
+
+def cfg_key(cfg: PoseNetConfig) -> dict:
+    """The config's part of the cache key: the fine-tuning fields only when fine-tuning
+    (so the frozen-head models keep their keys)."""
+    d = asdict(cfg)
+    if cfg.finetune_from is None:
+        for k in FINETUNE_KEYS:
+            d.pop(k)
+    return d
 
 
 def val_score(pe_m: np.ndarray, oe_deg: np.ndarray, deg_per_m: float = 10.0) -> float:
@@ -86,21 +107,82 @@ def make_net(in_dim: int, cfg: PoseNetConfig, x_mean, x_std, p_mean, p_scale):
     return PoseHead()
 
 
-def _predict(net, X: np.ndarray) -> np.ndarray:
+def _predict(net, X: np.ndarray, chunk: int = 1024) -> np.ndarray:
     import torch
     net.eval()
     with torch.no_grad():
-        return np.concatenate([net(torch.from_numpy(np.ascontiguousarray(X[s:s + 1024])).float()).numpy()
-                               for s in range(0, len(X), 1024)]) if len(X) else np.empty((0, 4), np.float32)
+        return np.concatenate([net(torch.from_numpy(np.ascontiguousarray(X[s:s + chunk])).float()).numpy()
+                               for s in range(0, len(X), chunk)]) if len(X) else np.empty((0, 4), np.float32)
 
 
-def _internal(net, X: np.ndarray) -> np.ndarray:
+def _internal(net, X: np.ndarray, chunk: int = 1024) -> np.ndarray:
     import torch
     net.eval()
     with torch.no_grad():
-        f = np.concatenate([net.internal(torch.from_numpy(np.ascontiguousarray(X[s:s + 1024])).float()).numpy()
-                            for s in range(0, len(X), 1024)])
+        f = np.concatenate([net.internal(torch.from_numpy(np.ascontiguousarray(X[s:s + chunk])).float()).numpy()
+                            for s in range(0, len(X), chunk)])
     return (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _pose_loss(out, y, beta: float):
+    """PoseNet's loss: ||p - p^|| + beta ||q - q^|| (batch mean)."""
+    return ((out[:, :2] - y[:, :2]).norm(dim=1) + beta * (out[:, 2:] - y[:, 2:]).norm(dim=1)).mean()
+
+
+def train_finetune(Xs: list[np.ndarray], Y: np.ndarray, beta: float, cfg: PoseNetConfig, seed: int, epochs: int,
+                   base_model, shape: tuple[int, int, int], val: tuple[np.ndarray, Video] | None = None,
+                   progress: bool = False) -> tuple[dict, list[float]]:
+    """Fine-tune the top of EfficientNet-Lite0 + the spatial head on cached stage inputs.
+    ``Xs``: one (N, D) float16 array per cached variant (0: plain), rows aligned with
+    ``Y``; each epoch draws one variant per image. With ``val`` returns the state of the
+    best validation epoch and the per-epoch scores; else the last state."""
+    import torch
+
+    from .finetune import make_finetune_net, torch_compute
+    with torch_compute(cfg.threads):
+        rng = seed_everything(seed)
+        p_mean, p_scale = Y[:, :2].mean(0), Y[:, :2].std(0) + 1e-6
+        net = make_finetune_net(base_model, cfg.finetune_from, shape, cfg.reduce_ch, cfg.hidden, cfg.dropout,
+                                p_mean, p_scale)
+        opt = torch.optim.Adam([{"params": net.backbone_parameters(), "lr": cfg.finetune_lr},
+                                {"params": net.head_parameters(), "lr": cfg.lr}], weight_decay=cfg.weight_decay)
+        Yt = torch.from_numpy(np.ascontiguousarray(Y, np.float32))
+        n = len(Y)
+        scores: list[float] = []
+        best_state, best = None, np.inf
+        for ep in range(epochs):
+            t0 = time.perf_counter()
+            net.train()
+            perm = rng.permutation(n)
+            var = rng.integers(len(Xs), size=n)
+            tot = 0.0
+            for s in range(0, n, cfg.batch):
+                b = perm[s:s + cfg.batch]
+                x = np.empty((len(b), Xs[0].shape[1]), np.float32)
+                for k in range(len(Xs)):
+                    m = var[b] == k
+                    if m.any():
+                        x[m] = Xs[k][b[m]]
+                loss = _pose_loss(net(torch.from_numpy(x)), Yt[torch.from_numpy(b)], beta)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                tot += float(loss.detach()) * len(b)
+            msg = f"epoch {ep + 1}/{epochs} loss {tot / max(n, 1):.3f} ({time.perf_counter() - t0:.0f} s)"
+            if val is not None:
+                pos, head = xyuv_to_pose(_predict(net, val[0], 256))
+                pe, oe = position_error_m(pos, val[1].pos_m), orientation_error_deg(head, val[1].heading_rad)
+                sc = val_score(pe, oe, cfg.val_deg_per_m)
+                scores.append(sc)
+                msg += f", validation {np.mean(pe):.2f} m {np.mean(oe):.1f} deg score {sc:.3f}"
+                if sc < best:
+                    best = sc
+                    best_state = {k: v.clone() for k, v in net.state_dict().items()}
+            log.info("posenet finetune beta=%g %s", beta, msg)
+            if progress:
+                print(f"  posenet finetune beta={beta:g} {msg}", flush=True)
+        state = best_state if best_state is not None else {k: v.clone() for k, v in net.state_dict().items()}
+    return state, scores
 
 
 def train_posenet(X: np.ndarray, Y: np.ndarray, beta: float, cfg: PoseNetConfig, seed: int, epochs: int,
@@ -162,11 +244,34 @@ class PoseNetLocalizer:
         self.cov: np.ndarray | None = None
         self.selection: dict = {}
         self.train_cpu_s = 0.0
+        self.train_wall_s = 0.0
         self.trained = False
+        self.stage_stores: list[FeatureStore] = []
+        if self.cfg.finetune_from is not None:
+            from .finetune import AugmentSpec, StageInputExtractor
+            if self.cfg.aug_variants < 0:
+                raise ValueError("aug_variants must be >= 0")
+            aug = AugmentSpec(self.cfg.aug_scale, self.cfg.aug_jitter)
+            self.stage_stores = [FeatureStore(StageInputExtractor(self.cfg.finetune_from, k, aug, self.seed,
+                                                                  cache_dir=store.cache_dir, threads=self.cfg.threads),
+                                              store.cache_dir, progress)
+                                 for k in range(self.cfg.aug_variants + 1)]
 
     def train_params(self) -> dict:
-        return {"cfg": asdict(self.cfg), "seed": self.seed, "val_video": self.val_video,
-                "features": self.store.extractor.name, "features_params": self.store.extractor.params, "v": 1}
+        p = {"cfg": cfg_key(self.cfg), "seed": self.seed, "val_video": self.val_video,
+             "features": self.store.extractor.name, "features_params": self.store.extractor.params, "v": 1}
+        if self.stage_stores:
+            p["stage_features"] = [st.extractor.params for st in self.stage_stores]
+        return p
+
+    def _inputs(self, video: Video, variant: int = 0) -> np.ndarray:
+        if self.stage_stores:
+            return self.stage_stores[variant].video_features(video)
+        return self.store.video_features(video)
+
+    @property
+    def _chunk(self) -> int:
+        return 256 if self.stage_stores else 1024
 
     @property
     def source(self) -> str:
@@ -177,6 +282,14 @@ class PoseNetLocalizer:
         return state_dict_nbytes(self.net.state_dict()) if self.net is not None else 0
 
     def _net_from(self, state: dict):
+        if self.stage_stores:
+            from .finetune import make_finetune_net
+            ex = self.stage_stores[0].extractor
+            net = make_finetune_net(ex.base.model(), self.cfg.finetune_from, ex.shape, self.cfg.reduce_ch,
+                                    self.cfg.hidden, self.cfg.dropout, state["p_mean"], state["p_scale"])
+            net.load_state_dict(state)
+            net.eval()
+            return net
         net = make_net(state["x_mean"].numel(), self.cfg, state["x_mean"], state["x_std"], state["p_mean"],
                        state["p_scale"])
         net.load_state_dict(state)
@@ -193,50 +306,75 @@ class PoseNetLocalizer:
         blob = self.models.load_torch(path)
         self.trained = blob is None
         if blob is None:
-            t0 = time.process_time()
-            Xtr = np.concatenate([self.store.video_features(v) for v in train_v])
-            Ytr = labels_xyuv(train_v)
-            Xval = self.store.video_features(val_v)
-            runs = {}
-            for beta in self.cfg.betas:
-                state, scores = train_posenet(Xtr, Ytr, beta, self.cfg, self.seed, self.cfg.epochs, (Xval, val_v))
-                runs[beta] = (state, scores)
-                log.info("posenet beta=%g best val score %.3f at epoch %d", beta, min(scores),
-                         int(np.argmin(scores)) + 1)
-                if self.progress:
-                    print(f"  posenet beta={beta:g}: best val score {min(scores):.3f} at epoch "
-                          f"{int(np.argmin(scores)) + 1}", flush=True)
-            beta = min(runs, key=lambda b: min(runs[b][1]))
-            best_epoch = int(np.argmin(runs[beta][1])) + 1
-            val_state = runs[beta][0]
-            val_net = self._net_from(val_state)
-            pos, head = xyuv_to_pose(_predict(val_net, Xval))
-            cov = calibrate_cov(residuals(pos, head, val_v), seed=self.seed)
-            X = np.concatenate([self.store.video_features(v) for v in reference])
-            state, _ = train_posenet(X, labels_xyuv(reference), beta, self.cfg, self.seed, best_epoch)
-            import torch
-            blob = {"state": state, "val_state": val_state, "cov": torch.as_tensor(cov),
-                    "beta": torch.tensor(beta), "best_epoch": torch.tensor(best_epoch),
-                    "val_scores": torch.tensor([runs[b][1] for b in self.cfg.betas]),
-                    "val_video": torch.tensor(val_v.video_id),
-                    "train_cpu_s": torch.tensor(time.process_time() - t0, dtype=torch.float64)}
+            blob = self._train(reference, train_v, val_v)
             self.models.save_torch(path, blob)
         self.net = self._net_from(blob["state"])
         self.val_net = self._net_from(blob["val_state"])
         self.cov = blob["cov"].numpy().astype(float)
         self.train_cpu_s = float(blob["train_cpu_s"])
+        self.train_wall_s = float(blob["train_wall_s"]) if "train_wall_s" in blob else 0.0
         self.selection = {"beta": float(blob["beta"]), "best_epoch": int(blob["best_epoch"]),
                           "val_video": int(blob["val_video"]),
                           "val_scores": {b: [round(float(s), 4) for s in row]
                                          for b, row in zip(self.cfg.betas, blob["val_scores"].numpy())}}
+        if self.train_wall_s:
+            self.selection["train_wall_s"] = round(self.train_wall_s, 1)
         self._split = (train_v, val_v)
         return self
+
+    def _train(self, reference: list[Video], train_v: list[Video], val_v: Video) -> dict:
+        """Beta (and epoch count) on the validation video, then the final model on every
+        reference video; returns the blob that is cached."""
+        import torch
+        t0, w0 = time.process_time(), time.perf_counter()
+        Ytr = labels_xyuv(train_v)
+        Xval = self._inputs(val_v)
+        if self.stage_stores:
+            ex = self.stage_stores[0].extractor
+            base_model, shape = ex.base.model(), ex.shape
+            nvar = len(self.stage_stores)
+            Xtr = [np.concatenate([self._inputs(v, k) for v in train_v]) for k in range(nvar)]
+
+            def train(X, Y, beta, epochs, val=None):
+                return train_finetune(X, Y, beta, self.cfg, self.seed, epochs, base_model, shape, val, self.progress)
+        else:
+            Xtr = np.concatenate([self._inputs(v) for v in train_v])
+
+            def train(X, Y, beta, epochs, val=None):
+                return train_posenet(X, Y, beta, self.cfg, self.seed, epochs, val)
+        runs = {}
+        for beta in self.cfg.betas:
+            state, scores = train(Xtr, Ytr, beta, self.cfg.epochs, (Xval, val_v))
+            runs[beta] = (state, scores)
+            log.info("posenet beta=%g best val score %.3f at epoch %d", beta, min(scores),
+                     int(np.argmin(scores)) + 1)
+            if self.progress:
+                print(f"  posenet beta={beta:g}: best val score {min(scores):.3f} at epoch "
+                      f"{int(np.argmin(scores)) + 1}", flush=True)
+        del Xtr
+        beta = min(runs, key=lambda b: min(runs[b][1]))
+        best_epoch = int(np.argmin(runs[beta][1])) + 1
+        val_state = runs[beta][0]
+        val_net = self._net_from(val_state)
+        pos, head = xyuv_to_pose(_predict(val_net, Xval, self._chunk))
+        cov = calibrate_cov(residuals(pos, head, val_v), seed=self.seed)
+        if self.stage_stores:
+            X = [np.concatenate([self._inputs(v, k) for v in reference]) for k in range(len(self.stage_stores))]
+        else:
+            X = np.concatenate([self._inputs(v) for v in reference])
+        state, _ = train(X, labels_xyuv(reference), beta, best_epoch)
+        return {"state": state, "val_state": val_state, "cov": torch.as_tensor(cov),
+                "beta": torch.tensor(beta), "best_epoch": torch.tensor(best_epoch),
+                "val_scores": torch.tensor([runs[b][1] for b in self.cfg.betas]),
+                "val_video": torch.tensor(val_v.video_id),
+                "train_cpu_s": torch.tensor(time.process_time() - t0, dtype=torch.float64),
+                "train_wall_s": torch.tensor(time.perf_counter() - w0, dtype=torch.float64)}
 
     # -- inference ----------------------------------------------------------------
     def predict(self, video: Video) -> np.ndarray:
         if self.net is None:
             raise RuntimeError("call fit() before localize()")
-        return _predict(self.net, self.store.video_features(video))
+        return _predict(self.net, self._inputs(video), self._chunk)
 
     def localize(self, video: Video) -> Measurements:
         return regression_measurements(video, self.predict(video), self.cov, self.source)
@@ -248,7 +386,7 @@ class PoseNetLocalizer:
         net = self.val_net if validation_model else self.net
         if net is None:
             raise RuntimeError("call fit() first")
-        return _internal(net, self.store.video_features(video))
+        return _internal(net, self._inputs(video), self._chunk)
 
     # -- feature provider for SVR --------------------------------------------------
     def fit_split(self, reference: list[Video]):

@@ -1,0 +1,106 @@
+"""PoseNet fine-tuning EfficientNet-Lite0's top on cached stage inputs (synthetic data)."""
+from __future__ import annotations
+
+from dataclasses import asdict
+
+import numpy as np
+import pytest
+from test_localizers_extra import _check_regression, _store, videos  # noqa: F401 - fixture
+
+from carttrack.data import Video
+from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb
+
+
+def _small(vids, n=8):
+    return [Video(v.video_id, v.names[:n], v.frame[:n], v.image_paths[:n], v.pos_m[:n], v.heading_rad[:n])
+            for v in vids]
+
+
+def test_augment_is_deterministic_small_and_never_flips():
+    from carttrack.localizers.finetune import AugmentSpec, augment_image
+    w, h = 256, 144
+    ramp = np.repeat(np.repeat(np.linspace(0, 255, w)[None, :, None], h, 0), 3, 2).astype(np.uint8)
+    spec = AugmentSpec(scale=0.85, jitter=0.2)
+    assert augment_image(ramp, "0L000020.jpg", 0, 0, spec) is ramp
+    a = augment_image(ramp, "0L000020.jpg", 1, 0, spec)
+    assert a.shape == ramp.shape and a.dtype == np.uint8
+    assert np.array_equal(a, augment_image(ramp, "0L000020.jpg", 1, 0, spec))
+    assert not np.array_equal(a, augment_image(ramp, "0L000020.jpg", 2, 0, spec))
+    assert not np.array_equal(a, augment_image(ramp, "0L000040.jpg", 1, 0, spec))
+    for k in range(1, 20):  # left stays left: the column means keep increasing (no mirror)
+        col = augment_image(ramp, f"0L{20 * k:06d}.jpg", k, 3, spec).astype(float).mean(axis=(0, 2))
+        assert col[-1] > col[0] + 100 and np.all(np.diff(col) >= -3)
+        # a crop of side >= 0.85: the visible ramp spans at least 85% of the original's
+        assert (col[-1] - col[0]) >= 0.8 * 255 * 0.85 * (1 - 0.2)
+    with pytest.raises(ValueError, match="aug_scale"):
+        AugmentSpec(scale=0.2)
+
+
+def test_stage_input_matches_torch_and_the_top_reproduces_the_frozen_descriptor(videos, tmp_path):  # noqa: F811
+    import torch
+
+    from carttrack.localizers.finetune import StageInputExtractor, make_finetune_net
+    base = EfficientNetLite0(backend="torch")
+    paths = videos[0].image_paths[:3]
+    for block in (15, 11):
+        ex = StageInputExtractor(block, 0, base=base, cache_dir=tmp_path / "cache")
+        got = ex.extract(paths)
+        assert got.dtype == np.float16 and got.shape == (3, ex.dim) and ex.dim == int(np.prod(ex.shape))
+        ref = ex.torch_maps(np.stack([read_image_rgb(p) for p in paths])).reshape(3, -1)
+        assert np.max(np.abs(got - ref)) <= 2e-3 * np.max(np.abs(ref)) + 1e-2
+        assert any((tmp_path / "cache" / "models" / "onnx").glob(f"{ex.name}-*.onnx"))
+        net = make_finetune_net(base.model(), block, ex.shape, 8, 16, 0.0, [0, 0], [1, 1]).eval()
+        with torch.no_grad():
+            maps = net.backbone(torch.from_numpy(got.astype(np.float32))).mean(dim=(2, 3)).numpy()
+        full = base.feature_maps(np.stack([read_image_rgb(p) for p in paths])).mean(dim=(2, 3)).numpy()
+        assert np.allclose(maps, full, atol=2e-2 * np.abs(full).max())
+    with pytest.raises(ValueError, match="finetune_from"):
+        StageInputExtractor(7)
+
+
+FT = dict(finetune_from=15, hidden=16, reduce_ch=4, epochs=2, batch=8, betas=(62.5,), aug_variants=1)
+
+
+def test_posenet_finetune_trains_caches_and_is_deterministic(videos, tmp_path, monkeypatch):  # noqa: F811
+    from carttrack.localizers import posenet as pmod
+    small = _small(videos)
+    loc = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **FT).fit(small[:3])
+    assert loc.trained and loc.train_cpu_s > 0 and loc.train_wall_s > 0
+    assert loc.selection["beta"] == 62.5 and 1 <= loc.selection["best_epoch"] <= 2
+    assert len(loc.stage_stores) == 2 and loc.train_params()["stage_features"][1]["variant"] == 1
+    _check_regression(loc.localize(small[3]), small[3])
+    f = loc.internal_features(small[3])
+    assert f.shape == (len(small[3]), 16) and np.allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-5)
+    # the stage inputs are cached entries of the feature cache, one per variant
+    assert {p.name.split("-")[2] for p in (tmp_path / "cache" / "features").iterdir()} >= {"b15"}
+    # a second fit loads the cached model
+    monkeypatch.setattr(pmod, "train_finetune", lambda *a, **k: pytest.fail("retrained"))
+    again = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **FT).fit(small[:3])
+    assert not again.trained and np.array_equal(again.predict(small[3]), loc.predict(small[3]))
+    monkeypatch.undo()
+    # deterministic for a seed: a fresh cache trains the same model
+    fresh = pmod.PoseNetLocalizer(_store(tmp_path / "other"), seed=0, **FT).fit(small[:3])
+    assert fresh.trained and np.array_equal(fresh.predict(small[3]), loc.predict(small[3]))
+    # every training parameter is in the key
+    keys = {pmod.PoseNetLocalizer(_store(tmp_path), seed=s, **dict(FT, **kw)).source
+            for s, kw in [(0, {}), (1, {}), (0, {"finetune_lr": 1e-3}), (0, {"aug_variants": 2}),
+                          (0, {"aug_jitter": 0.1}), (0, {"finetune_from": 11}), (0, {"reduce_ch": 8})]}
+    assert len(keys) == 7
+
+
+def test_frozen_posenet_keeps_its_cache_key():
+    """The fine-tuning fields do not enter the frozen head's key (its cached models stay valid)."""
+    from carttrack.localizers.posenet import FINETUNE_KEYS, PoseNetConfig, cfg_key
+    d = asdict(PoseNetConfig())
+    assert cfg_key(PoseNetConfig()) == {k: v for k, v in d.items() if k not in FINETUNE_KEYS}
+    assert cfg_key(PoseNetConfig(finetune_from=15))["finetune_from"] == 15
+
+
+def test_svr_on_finetuned_posenet(videos, tmp_path):  # noqa: F811
+    from carttrack.localizers.posenet import PoseNetLocalizer
+    from carttrack.localizers.svr import SVRLocalizer
+    small = _small(videos)
+    pn = PoseNetLocalizer(_store(tmp_path), seed=0, **FT)
+    loc = SVRLocalizer(pn, "svr-posenet", seed=0, c_grid=(1.0,), gamma_grid=(1.0,), grid_samples=16).fit(small[:3])
+    _check_regression(loc.localize(small[3]), small[3])
+    assert isinstance(pn.stage_stores[0], FeatureStore)
