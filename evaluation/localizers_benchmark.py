@@ -16,6 +16,7 @@ from them without refitting (``evaluation/trackers_on_localizers.py``).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
@@ -151,9 +152,12 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
 
 
 def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: int, out: Path | None,
-                  command: str, progress: bool = False) -> dict:
+                  command: str, progress: bool = False, videos: list[int] | None = None,
+                  options: dict | None = None) -> dict:
+    """``videos``: the test videos of the folds to run (default: every labelled video);
+    ``options``: localizer options (e.g. ``finetune_from``) given to every localizer."""
     ds = load_dataset(data)
-    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=True)
+    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=True, **(options or {}))
     results = {}
     feature_timing: dict[str, dict] = {}
     fresh = cached = 0
@@ -161,7 +165,7 @@ def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: i
         log.info("=== %s", name)
         per_mode: dict[str, dict] = {}
         infos = {}
-        for test, refs in lovo_folds(ds):
+        for test, refs in lovo_folds(ds, videos):
             print(f"[{time.strftime('%H:%M:%S')}] {name}: test video {test.video_id} "
                   f"(reference {[v.video_id for v in refs]})", flush=True)
             searched = folds.localize_all(name, test, refs)
@@ -285,8 +289,9 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
         for v, info in sorted(r["info"].items()):
             if "selection" in info:
                 s = info["selection"]
+                wall = f", training wall {s['train_wall_s'] / 60:.1f} min" if "train_wall_s" in s else ""
                 sel.append(f"| {name} | {v} | beta={s['beta']:g}, epochs={s['best_epoch']}, "
-                           f"validation video {s['val_video']} |")
+                           f"validation video {s['val_video']}{wall} |")
             if "report" in info:
                 rep = info["report"]
                 sel.append(f"| {name} | {v} | " + ", ".join(
@@ -313,6 +318,11 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=HERE / "results_localizers.md")
+    ap.add_argument("--videos", default=None, help="comma-separated test videos of the folds to run "
+                    "(default: every labelled video)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="localizer option for every localizer of this run (VALUE is JSON, e.g. "
+                    "finetune_from=15, betas=[125,62.5]); repeatable")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
@@ -322,6 +332,21 @@ def main(argv=None) -> int:
     bad = [n for n in names if n not in LOCALIZER_NAMES]
     if bad:
         ap.error(f"unknown localizer(s) {', '.join(bad)}; choose from {', '.join(LOCALIZER_NAMES)}")
+    options = {}
+    for opt in a.option:
+        key, sep, val = opt.partition("=")
+        if not sep or not key:
+            ap.error(f"--option {opt!r}: expected KEY=VALUE")
+        try:
+            options[key] = json.loads(val)
+        except json.JSONDecodeError:
+            ap.error(f"--option {opt!r}: VALUE is not JSON")
+    videos = None
+    if a.videos:
+        try:
+            videos = [int(v) for v in a.videos.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"--videos {a.videos!r}: expected comma-separated video ids")
     cache = a.cache or default_cache_dir()
     if a.data is None:
         import os
@@ -329,7 +354,8 @@ def main(argv=None) -> int:
         if not os.environ.get(DATA_ENV):
             ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
         a.data = Path(os.environ[DATA_ENV])
-    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, command("localizers_benchmark.py", argv), a.progress)
+    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, command("localizers_benchmark.py", argv), a.progress,
+                  videos, options)
     return 0
 
 

@@ -19,7 +19,7 @@ computed once per image and cached, and every epoch runs only the trained top.
   frame name), so it is the same in every run and every batch layout. Each variant is
   its own cache entry; training draws one variant per image per epoch.
 * :class:`FineTuneNet`: a trainable copy of blocks ``block..15`` + head conv (BatchNorm
-  statistics frozen, no drop-connect), then a *spatial* regression head on the
+  statistics frozen and folded into the convolutions, no drop-connect), then a *spatial* regression head on the
   (1280, 4, 8) maps: 1x1 conv to ``reduce_ch`` channels + ReLU, flattened (the layout of
   the image is kept, not pooled away), dropout, ``hidden``-unit FC + ReLU (PoseNet's
   internal features), dropout, FC to (x, y, u, v).
@@ -213,54 +213,104 @@ class StageInputExtractor:
         return out
 
 
-def make_finetune_net(base_model, block: int, shape: tuple[int, int, int], reduce_ch: int, hidden: int,
-                      dropout: float, p_mean, p_scale):
-    """The trainable top (blocks ``block..15`` + head conv, copies of the pretrained
-    ones) and the spatial regression head; eats flattened stage inputs."""
-    import copy
+def _fold_bn(weight, bn):
+    """(weight, bias) of a bias-free conv followed by an eval-mode BatchNorm, folded into one."""
+    import torch
+    with torch.no_grad():
+        scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+        w = weight * scale.view(-1, *([1] * (weight.dim() - 1)))
+        b = bn.bias - bn.running_mean * scale
+    return w.clone(), b.clone()
 
+
+def _top_modules():
+    """The trainable top, built from the pretrained EfficientNet-Lite0 modules with every
+    BatchNorm folded into its convolution (BN statistics are frozen in fine-tuning, so
+    this is the same function; it trains about twice as fast on a CPU). The 1x1
+    convolutions run as matrix products on channels-last tensors (B, H, W, C)."""
     import torch
     from torch import nn
+    from torch.nn import functional as F
+
+    class PointwiseBN(nn.Module):
+        def __init__(self, conv, bn):
+            super().__init__()
+            w, b = _fold_bn(conv.weight, bn)
+            self.weight = nn.Parameter(w.flatten(1))
+            self.bias = nn.Parameter(b)
+
+        def forward(self, x):  # (B, H, W, Cin) -> (B, H, W, Cout)
+            return F.linear(x, self.weight, self.bias)
+
+    class FoldedMBConv(nn.Module):
+        def __init__(self, blk):
+            super().__init__()
+            a = blk._block_args
+            self.expand = PointwiseBN(blk._expand_conv, blk._bn0) if a.expand_ratio != 1 else None
+            w, b = _fold_bn(blk._depthwise_conv.weight, blk._bn1)
+            self.dw_weight, self.dw_bias = nn.Parameter(w), nn.Parameter(b)
+            self.dw_pad = blk._depthwise_conv.static_padding
+            stride = a.stride if isinstance(a.stride, int) else a.stride[0]
+            self.stride = int(stride)
+            self.project = PointwiseBN(blk._project_conv, blk._bn2)
+            self.skip = bool(blk.id_skip and self.stride == 1 and a.input_filters == a.output_filters)
+            if getattr(blk, "has_se", False):
+                raise ValueError("squeeze-and-excitation blocks are not supported (EfficientNet-Lite has none)")
+
+        def forward(self, x):  # (B, H, W, C)
+            h = torch.clamp(self.expand(x), 0.0, 6.0) if self.expand is not None else x
+            h = self.dw_pad(h.permute(0, 3, 1, 2))
+            h = F.conv2d(h, self.dw_weight, self.dw_bias, self.stride, groups=h.shape[1])
+            h = torch.clamp(h, 0.0, 6.0).permute(0, 2, 3, 1)
+            h = self.project(h)
+            return h + x if self.skip else h
+
+    return PointwiseBN, FoldedMBConv
+
+
+def make_finetune_net(base_model, block: int, shape: tuple[int, int, int], reduce_ch: int, hidden: int,
+                      dropout: float, p_mean, p_scale):
+    """The trainable top (blocks ``block..15`` + head conv, initialised from the
+    pretrained ones, BatchNorm folded) and the spatial regression head; eats flattened
+    stage inputs (C, h, w)."""
+    import torch
+    from torch import nn
+
+    PointwiseBN, FoldedMBConv = _top_modules()
 
     class FineTuneNet(nn.Module):
         def __init__(self):
             super().__init__()
             self.in_shape = tuple(int(s) for s in shape)
-            self.blocks = nn.ModuleList(copy.deepcopy(b) for b in base_model._blocks[block:])
-            self.conv_head = copy.deepcopy(base_model._conv_head)
-            self.bn1 = copy.deepcopy(base_model._bn1)
-            self.act = copy.deepcopy(base_model._swish)
-            for p in self.parameters():
-                p.requires_grad_(True)
+            self.blocks = nn.ModuleList(FoldedMBConv(b) for b in base_model._blocks[block:])
+            self.conv_head = PointwiseBN(base_model._conv_head, base_model._bn1)
             with torch.no_grad():
                 h, w = self.backbone(torch.zeros(1, *self.in_shape)).shape[2:]
             self.register_buffer("p_mean", torch.as_tensor(np.asarray(p_mean, np.float32)))
             self.register_buffer("p_scale", torch.as_tensor(np.asarray(p_scale, np.float32)))
-            self.reduce = nn.Conv2d(1280, reduce_ch, 1)
+            self.reduce = nn.Linear(1280, reduce_ch)  # a 1x1 conv on the channels-last maps
             self.drop = nn.Dropout(dropout)
             self.fc1 = nn.Linear(reduce_ch * h * w, hidden)
             self.fc2 = nn.Linear(hidden, 4)
 
-        def train(self, mode: bool = True):
-            super().train(mode)
-            for mod in (*self.blocks, self.bn1):  # frozen BN statistics, no drop-connect
-                mod.eval()
-            return self
-
         def backbone_parameters(self):
-            return [p for mod in (*self.blocks, self.conv_head, self.bn1) for p in mod.parameters()]
+            return [p for mod in (*self.blocks, self.conv_head) for p in mod.parameters()]
 
         def head_parameters(self):
             return [p for mod in (self.reduce, self.fc1, self.fc2) for p in mod.parameters()]
 
-        def backbone(self, x):
-            x = x.view(len(x), *self.in_shape)
+        def _top(self, x):  # flattened (C, h, w) -> (B, h, w, 1280)
+            x = x.view(len(x), *self.in_shape).permute(0, 2, 3, 1)
             for b in self.blocks:
                 x = b(x)
-            return self.act(self.bn1(self.conv_head(x)))
+            return torch.clamp(self.conv_head(x), 0.0, 6.0)
+
+        def backbone(self, x):
+            """(B, 1280, h, w) maps: EfficientNet-Lite0's last feature maps."""
+            return self._top(x).permute(0, 3, 1, 2)
 
         def internal(self, x):
-            z = torch.relu(self.reduce(self.backbone(x))).flatten(1)
+            z = torch.relu(self.reduce(self._top(x))).flatten(1)
             return torch.relu(self.fc1(self.drop(z)))
 
         def forward(self, x):
