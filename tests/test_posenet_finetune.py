@@ -104,3 +104,34 @@ def test_svr_on_finetuned_posenet(videos, tmp_path):  # noqa: F811
     loc = SVRLocalizer(pn, "svr-posenet", seed=0, c_grid=(1.0,), gamma_grid=(1.0,), grid_samples=16).fit(small[:3])
     _check_regression(loc.localize(small[3]), small[3])
     assert isinstance(pn.stage_stores[0], FeatureStore)
+
+
+def test_integrated_autocorrelation_and_cov_methods():
+    from carttrack.localizers.training import calibrate_cov, integrated_autocorr_frames
+    rng = np.random.default_rng(0)
+    iid = rng.normal(size=(4000, 3))
+    assert 1.0 <= integrated_autocorr_frames(iid) < 1.3
+    ar = np.zeros((4000, 3))
+    for t in range(1, 4000):  # AR(1), phi = 0.9: tau = (1 + phi) / (1 - phi) = 19
+        ar[t] = 0.9 * ar[t - 1] + rng.normal(size=3)
+    tau = integrated_autocorr_frames(ar)
+    assert 13 < tau < 25
+    full = calibrate_cov(ar, method="full")
+    assert np.allclose(calibrate_cov(ar, method="decorrelated") - np.diag([1e-4, 1e-4, 1e-5]),
+                       (full - np.diag([1e-4, 1e-4, 1e-5])) * tau)
+    heavy = np.concatenate([iid, rng.normal(0, 20, (200, 3))])
+    assert np.all(np.diag(calibrate_cov(heavy, method="mcd")) < np.diag(calibrate_cov(heavy, method="full")) / 5)
+    with pytest.raises(ValueError, match="covariance calibration"):
+        calibrate_cov(iid, method="nope")
+
+
+def test_cov_method_renames_the_source_not_the_model(videos, tmp_path, monkeypatch):  # noqa: F811
+    from carttrack.localizers import posenet as pmod
+    from test_localizers_extra import PN
+    a = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN).fit(videos[:3])
+    monkeypatch.setattr(pmod, "train_posenet", lambda *a, **k: pytest.fail("retrained"))
+    b = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, cov_method="decorrelated", **PN).fit(videos[:3])
+    assert a.source != b.source and np.array_equal(a.predict(videos[3]), b.predict(videos[3]))
+    assert len(a.val_residuals) == len(videos[2]) and not np.allclose(a.cov, b.cov)
+    with pytest.raises(ValueError, match="cov_method"):
+        pmod.PoseNetLocalizer(_store(tmp_path), cov_method="nope")

@@ -35,7 +35,7 @@ from ..data import Video
 from ..errors import ConfigError
 from ..features import FeatureStore
 from ..measurement import Measurements
-from .training import (ModelCache, calibrate_cov, labels_xyuv, pick_validation,
+from .training import (COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, pick_validation,
                       regression_measurements, residuals, seed_everything, state_dict_nbytes, xyuv_to_pose)
 from ..metrics import orientation_error_deg, position_error_m
 from .retrieval import RetrievalIndex, RetrievalSearch
@@ -229,7 +229,8 @@ class PoseNetLocalizer:
     kind = "regression"
 
     def __init__(self, store: FeatureStore, name: str = "posenet", seed: int = 0, cache_dir=None,
-                 progress: bool = False, val_video: int | None = None, **cfg):
+                 progress: bool = False, val_video: int | None = None, cov_method: str = DEFAULT_COV_METHOD,
+                 **cfg):
         if "betas" in cfg:
             cfg["betas"] = tuple(float(b) for b in cfg["betas"])
         self.store = store
@@ -237,6 +238,9 @@ class PoseNetLocalizer:
         self.seed = int(seed)
         self.cfg = PoseNetConfig(**cfg)
         self.val_video = val_video
+        if cov_method not in COV_METHODS:
+            raise ValueError(f"unknown cov_method {cov_method!r}; choose from {', '.join(COV_METHODS)}")
+        self.cov_method = cov_method
         self.models = ModelCache(cache_dir if cache_dir is not None else store.cache_dir)
         self.progress = progress
         self.net = None
@@ -275,7 +279,9 @@ class PoseNetLocalizer:
 
     @property
     def source(self) -> str:
-        return f"regression:posenet-{stable_hash(self.train_params())}"
+        """Names the model and (when not the original ``mcd``) the covariance calibration."""
+        p = self.train_params() if self.cov_method == "mcd" else {**self.train_params(), "cov": self.cov_method}
+        return f"regression:posenet-{stable_hash(p)}"
 
     @property
     def model_nbytes(self) -> int:
@@ -310,7 +316,11 @@ class PoseNetLocalizer:
             self.models.save_torch(path, blob)
         self.net = self._net_from(blob["state"])
         self.val_net = self._net_from(blob["val_state"])
-        self.cov = blob["cov"].numpy().astype(float)
+        if "val_res" not in blob:  # cached before the residuals were kept: recompute them
+            pos, head = xyuv_to_pose(_predict(self.val_net, self._inputs(val_v), self._chunk))
+            blob["val_res"] = residuals(pos, head, val_v)
+        self.val_residuals = np.asarray(blob["val_res"], float)
+        self.cov = calibrate_cov(self.val_residuals, seed=self.seed, method=self.cov_method)
         self.train_cpu_s = float(blob["train_cpu_s"])
         self.train_wall_s = float(blob["train_wall_s"]) if "train_wall_s" in blob else 0.0
         self.selection = {"beta": float(blob["beta"]), "best_epoch": int(blob["best_epoch"]),
@@ -357,13 +367,14 @@ class PoseNetLocalizer:
         val_state = runs[beta][0]
         val_net = self._net_from(val_state)
         pos, head = xyuv_to_pose(_predict(val_net, Xval, self._chunk))
-        cov = calibrate_cov(residuals(pos, head, val_v), seed=self.seed)
+        val_res = residuals(pos, head, val_v)
+        cov = calibrate_cov(val_res, seed=self.seed)
         if self.stage_stores:
             X = [np.concatenate([self._inputs(v, k) for v in reference]) for k in range(len(self.stage_stores))]
         else:
             X = np.concatenate([self._inputs(v) for v in reference])
         state, _ = train(X, labels_xyuv(reference), beta, best_epoch)
-        return {"state": state, "val_state": val_state, "cov": torch.as_tensor(cov),
+        return {"state": state, "val_state": val_state, "cov": torch.as_tensor(cov), "val_res": torch.as_tensor(val_res),
                 "beta": torch.tensor(beta), "best_epoch": torch.tensor(best_epoch),
                 "val_scores": torch.tensor([runs[b][1] for b in self.cfg.betas]),
                 "val_video": torch.tensor(val_v.video_id),

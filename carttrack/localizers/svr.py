@@ -35,7 +35,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import ConfigError
 from ..measurement import Measurements
-from .training import ModelCache, calibrate_cov, labels_xyuv, regression_measurements, residuals, \
+from .training import COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, regression_measurements, residuals, \
     xyuv_to_pose
 
 log = logging.getLogger(__name__)
@@ -52,6 +52,7 @@ class SVRConfig:
     grid_samples: int = 1500
     fit_samples: int | None = None
     cache_mb: float = 500.0
+    cov_method: str = DEFAULT_COV_METHOD  # calibration of the covariance (training.calibrate_cov); not a model key
 
 
 def median_sq_dist(X: np.ndarray, rng: np.random.Generator, n: int = 1000) -> float:
@@ -151,6 +152,8 @@ class SVRLocalizer:
         self.name = name
         self.seed = int(seed)
         self.cfg = SVRConfig(**cfg)
+        if self.cfg.cov_method not in COV_METHODS:
+            raise ValueError(f"unknown cov_method {self.cfg.cov_method!r}; choose from {', '.join(COV_METHODS)}")
         self.models = ModelCache(cache_dir if cache_dir is not None else provider.store.cache_dir)
         self.progress = progress
         self.svr: _SVRSet | None = None
@@ -162,11 +165,16 @@ class SVRLocalizer:
         self._features = None
 
     def train_params(self) -> dict:
-        return {"cfg": asdict(self.cfg), "seed": self.seed, "provider": self.provider.train_params(), "v": 1}
+        cfg = asdict(self.cfg)
+        cfg.pop("cov_method")  # the covariance is calibrated from the stored validation residuals
+        return {"cfg": cfg, "seed": self.seed, "provider": self.provider.train_params(), "v": 1}
 
     @property
     def source(self) -> str:
-        return f"regression:{self.name}-{stable_hash(self.train_params())}"
+        p = self.train_params()
+        if self.cfg.cov_method != "mcd":
+            p = {**p, "cov": self.cfg.cov_method}
+        return f"regression:{self.name}-{stable_hash(p)}"
 
     @property
     def model_nbytes(self) -> int:
@@ -181,6 +189,9 @@ class SVRLocalizer:
         self._features = feat
         path = self.models.path("svr", self.train_params(), self.models.reference_key(reference), "npz")
         z = self.models.load_npz(path)
+        if z is not None and "val_res" not in z:
+            log.info("%s: cached SVRs without validation residuals: refitting", self.name)
+            z = None
         self.trained = z is None or self.provider.trained
         if z is None:
             t0 = time.process_time()
@@ -194,17 +205,19 @@ class SVRLocalizer:
                     f"{t}: C={report[t]['C']:g} gamma={report[t]['gamma']:g}" for t in TARGETS), flush=True)
             val_svr = _SVRSet.fit(*self._subsample(Xtr, Ytr), params, self.cfg)
             pos, head = xyuv_to_pose(val_svr.predict(val_feat(val_v)))
-            cov = calibrate_cov(residuals(pos, head, val_v), seed=self.seed)
+            val_res = residuals(pos, head, val_v)
+            cov = calibrate_cov(val_res, seed=self.seed)
             X = np.concatenate([feat(v) for v in reference])
             final = _SVRSet.fit(*self._subsample(X, labels_xyuv(reference)), params, self.cfg)
-            z = dict(final.a, cov=cov, val_video=np.array(val_v.video_id),
+            z = dict(final.a, cov=cov, val_res=val_res, val_video=np.array(val_v.video_id),
                      report=np.array(json.dumps(report)), train_cpu_s=np.array(time.process_time() - t0))
             self.models.save_npz(path, **z)
         self.svr_cpu_s = float(z["train_cpu_s"])
         self.train_cpu_s = self.svr_cpu_s + float(self.provider.train_cpu_s)
-        self.cov = np.asarray(z["cov"], float)
+        self.val_residuals = np.asarray(z["val_res"], float)
+        self.cov = calibrate_cov(self.val_residuals, seed=self.seed, method=self.cfg.cov_method)
         self.report = json.loads(str(z["report"]))
-        self.svr = _SVRSet({k: v for k, v in z.items() if k not in ("cov", "val_video", "report", "train_cpu_s")})
+        self.svr = _SVRSet({k: v for k, v in z.items() if k not in ("cov", "val_res", "val_video", "report", "train_cpu_s")})
         return self
 
     def _subsample(self, X, Y):

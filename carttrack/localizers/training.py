@@ -143,16 +143,52 @@ def residuals(pred_pos: np.ndarray, pred_head: np.ndarray, video: Video) -> np.n
     return np.column_stack([pred_pos - video.pos_m, angle_diff_rad(pred_head, video.heading_rad)])
 
 
-def calibrate_cov(res: np.ndarray, support_fraction: float = 0.9, seed: int = 0) -> np.ndarray:
-    """Robust (3, 3) covariance of validation residuals (dx_m, dy_m, dheading_rad).
+COV_METHODS = ("mcd", "full", "decorrelated")
+DEFAULT_COV_METHOD = "mcd"
 
-    Minimum covariance determinant on ``support_fraction`` of the residuals: it
-    describes the core of the error distribution, leaving the gross errors (wrong
-    aisle) to the tracker's heavy-tailed model. Falls back to the sample covariance
-    for fewer than 10 residuals; a small floor keeps it positive definite.
-    """
+
+def integrated_autocorr_frames(res: np.ndarray, max_lag: int | None = None) -> float:
+    """Integrated autocorrelation time (in frames) of a residual sequence (N, d):
+    ``1 + 2 * sum_k rho_k`` of each standardised component, summed over lags until the
+    autocorrelation first drops below zero (the initial positive sequence), averaged over
+    components. 1 for independent residuals; n frames with correlated errors carry the
+    information of about n / tau independent ones."""
     res = np.asarray(res, float)
-    if len(res) >= 10:
+    n = len(res)
+    if n < 4:
+        return 1.0
+    max_lag = min(n - 1, max_lag if max_lag is not None else max(1, n // 4))
+    taus = []
+    for c in res.T:
+        c = c - c.mean()
+        var = float(c @ c)
+        if var <= 1e-18:
+            continue
+        f = np.fft.rfft(c, 2 * n)
+        ac = np.fft.irfft(f * np.conj(f))[:max_lag + 1] / var
+        neg = np.nonzero(ac[1:] < 0)[0]
+        stop = int(neg[0]) + 1 if len(neg) else max_lag + 1
+        taus.append(1.0 + 2.0 * float(ac[1:stop].sum()))
+    return float(max(1.0, np.mean(taus))) if taus else 1.0
+
+
+def calibrate_cov(res: np.ndarray, support_fraction: float = 0.9, seed: int = 0, method: str = "mcd") -> np.ndarray:
+    """(3, 3) covariance of validation residuals (dx_m, dy_m, dheading_rad), in frame order.
+
+    ``mcd``: minimum covariance determinant on ``support_fraction`` of the residuals:
+    the core of the error distribution, leaving the gross errors (wrong aisle) to the
+    tracker's heavy-tailed model. ``full``: the sample covariance of every residual (the
+    regressors' errors are a broad distribution, not a core plus rare outliers).
+    ``decorrelated``: ``full`` times the residuals' integrated autocorrelation time
+    (:func:`integrated_autocorr_frames`): a regressor errs the same way for many
+    consecutive frames, so a tracker that multiplies per-frame likelihoods as if they
+    were independent would otherwise count one error many times over.
+    Fewer than 10 residuals: the sample covariance; a small floor keeps it positive definite.
+    """
+    if method not in COV_METHODS:
+        raise ValueError(f"unknown covariance calibration {method!r}; choose from {', '.join(COV_METHODS)}")
+    res = np.asarray(res, float)
+    if len(res) >= 10 and method == "mcd":
         from sklearn.covariance import MinCovDet
         try:
             cov = MinCovDet(support_fraction=support_fraction, random_state=seed).fit(res).covariance_
@@ -162,6 +198,8 @@ def calibrate_cov(res: np.ndarray, support_fraction: float = 0.9, seed: int = 0)
         cov = np.cov(res.T)
     else:
         cov = np.diag([1.0, 1.0, 0.1])
+    if method == "decorrelated":
+        cov = cov * integrated_autocorr_frames(res)
     cov = 0.5 * (cov + cov.T) + np.diag([1e-4, 1e-4, 1e-5])
     return cov
 
