@@ -130,6 +130,16 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   highest-id reference video, held out) by mean position error (m) + mean orientation
   error (deg) / 10; the final head is retrained on all four reference videos with that
   beta for that many epochs. (u, v) is renormalised at test time.
+- **posenet, fine-tuned** (`--option finetune_from=15`, see `evaluation/results_posenet.md`):
+  EfficientNet-Lite0's last stage (block 15) and head conv are trained, BatchNorm statistics
+  frozen and folded into the convolutions; everything below block 15 is frozen, run once per
+  image on ONNX Runtime and cached (float16 (192, 4, 8) maps, plus `aug_variants` augmented
+  variants: crop of side >= 85 % resized back, brightness/contrast/saturation x [0.8, 1.2],
+  no flips; each epoch draws one variant per image). Spatial head on the (1280, 4, 8) maps:
+  1x1 conv to 32 channels + ReLU, flattened (1024), dropout, FC `hidden` + ReLU (the internal
+  features), dropout, FC 4. Same loss, beta/epoch selection on the validation video and
+  final retrain as the frozen head; Adam lr 1e-3 (head) / 1e-4 (blocks), torch threads fixed,
+  deterministic algorithms.
 - **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (1024-D after ReLU,
   L2-normalised) of the final head.
 - **svr-triplet / svr-posenet**: four RBF `sklearn.svm.SVR` (x, y, u, v; standardised
@@ -142,8 +152,11 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   calibration below is not).
 - **Regression covariances** (K=1 measurements): a constant (3, 3) covariance of the
   residuals (dx, dy, dheading) on the held-out validation video, from a model trained
-  without it: minimum covariance determinant on 90% support (the core of the error
-  distribution; gross errors are left to the trackers' heavy-tailed model).
+  without it (the residuals are stored with the model): by default (`cov_method="mcd"`)
+  minimum covariance determinant on 90% support (the core of the error distribution; gross
+  errors are left to the trackers' heavy-tailed model); `full` = the sample covariance;
+  `decorrelated` = `full` x the residuals' integrated autocorrelation time (see
+  `evaluation/results_posenet.md`).
 - **Retrieval + TC**: `temporal_constraint` of carttrack.localizers.retrieval over each
   localizer's own index and query features (radius 4 m).
 - Development choices (triplet head/lr/epochs, SVR grid) were made on a split inside
