@@ -18,6 +18,17 @@ is retrained on *all* reference videos with that beta for that many epochs. The
 covariance of the measurements is calibrated from the validation residuals of the
 selected validation model (trained without the validation video, so it is honest).
 
+``finetune_from=15`` (or 11) instead trains EfficientNet-Lite0's top from the images:
+block 15 (or blocks 11-15) and the head conv, on cached stage inputs of the image and of
+``aug_variants`` augmented copies (see :mod:`carttrack.localizers.finetune`), with a
+spatial head on the (1280, 4, 8) maps (1x1 conv to ``reduce_ch`` + ReLU, flattened,
+dropout, ``hidden`` + ReLU, dropout, 4); the same loss, beta / epoch selection and final
+retrain. Adam lr ``lr`` for the head and ``finetune_lr`` for the blocks.
+
+``cov_method`` picks how the validation residuals (kept with the model) become the
+covariance (:func:`carttrack.localizers.training.calibrate_cov`); it names the source,
+not the model.
+
 The penultimate activations (``hidden``-D, after ReLU, L2-normalised) are the
 "internal features": :class:`PoseNetNNLocalizer` retrieves on them (1-NN POSENET)
 and the SVR localizer regresses on them (SVR POSENET).
