@@ -241,8 +241,11 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
          f"the fold work (fit + localize, summed over localizers and folds): {_fold_wall_min(results):.0f} min",
          "- errors: pe = position error (m), oe = orientation error (deg); p95/max of pe; >2 m = % of frames "
          "with pe > 2 m. 'all' pools every frame of the five folds.", ""]
-    L += ["## Overall (all 10,259 labelled frames pooled)" if sum(len(ds.video(v)) for v in ds.labelled_ids) == 10259
-          else "## Overall (all labelled frames pooled)", "",
+    tested = sorted({v for r in results.values() for errs in r["errors"].values() for v in errs})
+    n_tested = sum(len(ds.video(v)) for v in tested)
+    L += [f"## Overall (all {n_tested:,} labelled frames pooled)" if tested == list(ds.labelled_ids)
+          else f"## Overall (the {n_tested:,} frames of test videos {', '.join(map(str, tested))} pooled: "
+          "not every fold)", "",
           "| localizer | row | pe_mean | pe_median | oe_mean | oe_median | p95 | max | >2 m % | paper Table II (mean) |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     ours = {}
