@@ -16,6 +16,7 @@ from them without refitting (``evaluation/trackers_on_localizers.py``).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 import time
@@ -129,6 +130,16 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   highest-id reference video, held out) by mean position error (m) + mean orientation
   error (deg) / 10; the final head is retrained on all four reference videos with that
   beta for that many epochs. (u, v) is renormalised at test time.
+- **posenet, fine-tuned** (`--option finetune_from=15`, see `evaluation/results_posenet.md`):
+  EfficientNet-Lite0's last stage (block 15) and head conv are trained, BatchNorm statistics
+  frozen and folded into the convolutions; everything below block 15 is frozen, run once per
+  image on ONNX Runtime and cached (float16 (192, 4, 8) maps, plus `aug_variants` augmented
+  variants: crop of side >= 85 % resized back, brightness/contrast/saturation x [0.8, 1.2],
+  no flips; each epoch draws one variant per image). Spatial head on the (1280, 4, 8) maps:
+  1x1 conv to 32 channels + ReLU, flattened (1024), dropout, FC `hidden` + ReLU (the internal
+  features), dropout, FC 4. Same loss, beta/epoch selection on the validation video and
+  final retrain as the frozen head; Adam lr 1e-3 (head) / 1e-4 (blocks), torch threads fixed,
+  deterministic algorithms.
 - **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (1024-D after ReLU,
   L2-normalised) of the final head.
 - **svr-triplet / svr-posenet**: four RBF `sklearn.svm.SVR` (x, y, u, v; standardised
@@ -141,8 +152,11 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   calibration below is not).
 - **Regression covariances** (K=1 measurements): a constant (3, 3) covariance of the
   residuals (dx, dy, dheading) on the held-out validation video, from a model trained
-  without it: minimum covariance determinant on 90% support (the core of the error
-  distribution; gross errors are left to the trackers' heavy-tailed model).
+  without it (the residuals are stored with the model): by default (`cov_method="mcd"`)
+  minimum covariance determinant on 90% support (the core of the error distribution; gross
+  errors are left to the trackers' heavy-tailed model); `full` = the sample covariance;
+  `decorrelated` = `full` x the residuals' integrated autocorrelation time (see
+  `evaluation/results_posenet.md`).
 - **Retrieval + TC**: `temporal_constraint` of carttrack.localizers.retrieval over each
   localizer's own index and query features (radius 4 m).
 - Development choices (triplet head/lr/epochs, SVR grid) were made on a split inside
@@ -151,9 +165,12 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
 
 
 def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: int, out: Path | None,
-                  command: str, progress: bool = False) -> dict:
+                  command: str, progress: bool = False, videos: list[int] | None = None,
+                  options: dict | None = None) -> dict:
+    """``videos``: the test videos of the folds to run (default: every labelled video);
+    ``options``: localizer options (e.g. ``finetune_from``) given to every localizer."""
     ds = load_dataset(data)
-    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=True)
+    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=True, **(options or {}))
     results = {}
     feature_timing: dict[str, dict] = {}
     fresh = cached = 0
@@ -161,7 +178,7 @@ def run_benchmark(data: Path, names: list[str], cache_dir: Path, k: int, seed: i
         log.info("=== %s", name)
         per_mode: dict[str, dict] = {}
         infos = {}
-        for test, refs in lovo_folds(ds):
+        for test, refs in lovo_folds(ds, videos):
             print(f"[{time.strftime('%H:%M:%S')}] {name}: test video {test.video_id} "
                   f"(reference {[v.video_id for v in refs]})", flush=True)
             searched = folds.localize_all(name, test, refs)
@@ -224,8 +241,11 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
          f"the fold work (fit + localize, summed over localizers and folds): {_fold_wall_min(results):.0f} min",
          "- errors: pe = position error (m), oe = orientation error (deg); p95/max of pe; >2 m = % of frames "
          "with pe > 2 m. 'all' pools every frame of the five folds.", ""]
-    L += ["## Overall (all 10,259 labelled frames pooled)" if sum(len(ds.video(v)) for v in ds.labelled_ids) == 10259
-          else "## Overall (all labelled frames pooled)", "",
+    tested = sorted({v for r in results.values() for errs in r["errors"].values() for v in errs})
+    n_tested = sum(len(ds.video(v)) for v in tested)
+    L += [f"## Overall (all {n_tested:,} labelled frames pooled)" if tested == list(ds.labelled_ids)
+          else f"## Overall (the {n_tested:,} frames of test videos {', '.join(map(str, tested))} pooled: "
+          "not every fold)", "",
           "| localizer | row | pe_mean | pe_median | oe_mean | oe_median | p95 | max | >2 m % | paper Table II (mean) |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     ours = {}
@@ -285,8 +305,9 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
         for v, info in sorted(r["info"].items()):
             if "selection" in info:
                 s = info["selection"]
+                wall = f", training wall {s['train_wall_s'] / 60:.1f} min" if "train_wall_s" in s else ""
                 sel.append(f"| {name} | {v} | beta={s['beta']:g}, epochs={s['best_epoch']}, "
-                           f"validation video {s['val_video']} |")
+                           f"validation video {s['val_video']}{wall} |")
             if "report" in info:
                 rep = info["report"]
                 sel.append(f"| {name} | {v} | " + ", ".join(
@@ -313,6 +334,11 @@ def main(argv=None) -> int:
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=HERE / "results_localizers.md")
+    ap.add_argument("--videos", default=None, help="comma-separated test videos of the folds to run "
+                    "(default: every labelled video)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="localizer option for every localizer of this run (VALUE is JSON, e.g. "
+                    "finetune_from=15, betas=[125,62.5]); repeatable")
     ap.add_argument("--progress", action="store_true")
     ap.add_argument("-v", "--verbose", action="store_true")
     a = ap.parse_args(argv)
@@ -322,6 +348,21 @@ def main(argv=None) -> int:
     bad = [n for n in names if n not in LOCALIZER_NAMES]
     if bad:
         ap.error(f"unknown localizer(s) {', '.join(bad)}; choose from {', '.join(LOCALIZER_NAMES)}")
+    options = {}
+    for opt in a.option:
+        key, sep, val = opt.partition("=")
+        if not sep or not key:
+            ap.error(f"--option {opt!r}: expected KEY=VALUE")
+        try:
+            options[key] = json.loads(val)
+        except json.JSONDecodeError:
+            ap.error(f"--option {opt!r}: VALUE is not JSON")
+    videos = None
+    if a.videos:
+        try:
+            videos = [int(v) for v in a.videos.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"--videos {a.videos!r}: expected comma-separated video ids")
     cache = a.cache or default_cache_dir()
     if a.data is None:
         import os
@@ -329,7 +370,8 @@ def main(argv=None) -> int:
         if not os.environ.get(DATA_ENV):
             ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
         a.data = Path(os.environ[DATA_ENV])
-    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, command("localizers_benchmark.py", argv), a.progress)
+    run_benchmark(a.data, names, cache, a.k, a.seed, a.out, command("localizers_benchmark.py", argv), a.progress,
+                  videos, options)
     return 0
 
 
