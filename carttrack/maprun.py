@@ -5,7 +5,6 @@ plausibility figures of a run on unlabelled footage."""
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,19 +13,10 @@ from .cache import stable_hash
 from .data import Video
 from .errors import CarttrackError, DataError
 from .measurement import Measurements, Trajectory
+from .run import RunResult
 from .storemap import StoreMap, visual_odometry_from_map
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class MapRunResult:
-    video: Video
-    measurements: Measurements
-    trajectory: Trajectory
-    reference: list[Video]
-    raw_trajectory: Trajectory | None = None   # the tracker's own output, before the covariance calibration
-    cov_calibration: object | None = None      # carttrack.uncertainty.CovarianceCalibration, when fitted
 
 
 class MapRunner:
@@ -108,7 +98,7 @@ class MapRunner:
         from .trackers import StoreContext
         return StoreContext(self.map.ref_pos_m, self.map.ref_heading_rad, self.pairs, config_path, self.seed)
 
-    def run(self, video: Video, tracker: str = "smoother", config_path: Path | None = None) -> MapRunResult:
+    def run(self, video: Video, tracker: str = "smoother", config_path: Path | None = None) -> RunResult:
         """``tracker``: a ``--tracker`` option (a tracker, or ``tc``: the temporal-constraint
         search), as :func:`carttrack.run.run_video` takes it."""
         from .methods import Method, search
@@ -126,7 +116,7 @@ class MapRunner:
         if method.tracks and self.calibrate_covariance:
             from .uncertainty import calibrate_trajectory
             raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, self.cache_dir)
-        return MapRunResult(video, meas, traj, self.map.reference, raw, cal)
+        return RunResult(video, meas, traj, self.map.reference, raw, cal)
 
 
 def plausibility(traj: Trajectory, ref_pos_m: np.ndarray, max_speed_mps: float = 2.0) -> dict:
