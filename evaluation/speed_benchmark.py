@@ -76,10 +76,12 @@ FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 referen
 
 
 def header(title: str, argv) -> str:
+    load = os.getloadavg()[0]
+    busy = (f"**the cores were shared with other jobs** (load average at start {load:.1f}): absolute times are "
+            "disturbed, compare rows of the same table (same run, same frames)") if load > 1.5 else (
+            f"no other job (load average at start {load:.1f})")
     return (f"## {title}\n\n- command: `python evaluation/speed_benchmark.py {' '.join(argv)}`\n"
-            f"- machine: {machine()}; **shared with three other jobs running at the same time** "
-            f"(load average at start {os.getloadavg()[0]:.1f}): absolute times are disturbed, compare rows of "
-            "the same table (same run, same frames)\n"
+            f"- machine: {machine()}; {busy}\n"
             f"- date: {datetime.datetime.now().isoformat(timespec='seconds')}\n\n")
 
 
