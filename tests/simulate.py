@@ -230,3 +230,12 @@ def simulate_odometry(traj: SimTrajectory, rng: np.random.Generator, sigma_theta
             if np.isfinite(dr[i]):
                 dr[i] = rng.uniform(-math.pi, math.pi)
     return Odometry(dth, sth, dpos, sxy, dr, sdr, "sim"), bad
+
+
+def store_context(store: Store, seed: int = 123, **pair_kwargs):
+    """The trackers' StoreContext of the test store: its reference poses and two simulated
+    calibration videos of 300 frames (5 % outliers; ``pair_kwargs`` go to calibration_pairs)."""
+    from carttrack.trackers import StoreContext
+    rng = np.random.default_rng(seed)
+    pairs = calibration_pairs(store, rng, n_videos=2, n_frames=300, outlier_prob=0.05, **pair_kwargs)
+    return StoreContext(store.ref_pos_m, store.ref_heading_rad, pairs, None, 0)

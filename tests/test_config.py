@@ -34,34 +34,18 @@ def test_every_key_of_the_shipped_file_is_commented(name):
             assert "#" in ln, f"{name}.toml: key without a comment: {ln!r}"
 
 
-def _field_comments(cls) -> dict[str, str]:
-    """The comment of every field in config.py (``name: type = default  # comment`` and its
-    continuation lines): the one source of the key documentation."""
-    out, last = {}, None
-    for ln in inspect.getsource(cls).splitlines():
-        m = re.match(r"^\s+(\w+): [^=]+=.*?#\s?(.*)$", ln)
-        if m:
-            last = m.group(1)
-            out[last] = m.group(2).strip()
-            continue
-        m = re.match(r"^\s+#\s?(.*)$", ln)
-        if m and last:
-            out[last] += " " + m.group(1).strip()
-            continue
-        last = None
-    return out
-
-
-def _toml_comments(path) -> dict[tuple[str, str], str]:
+def _comments(lines, key_re: str, section_re: str | None = None) -> dict:
+    """The comment of every key line (``key_re``: groups key, comment) with its continuation
+    lines (``   # more``); with ``section_re`` the keys are (section, key)."""
     out, sec, last = {}, None, None
-    for ln in path.read_text().splitlines():
-        m = re.match(r"^\[(\w+)\]", ln)
+    for ln in lines:
+        m = re.match(section_re, ln) if section_re else None
         if m:
             sec, last = m.group(1), None
             continue
-        m = re.match(r"^(\w+)\s*=.*?#\s?(.*)$", ln)
+        m = re.match(key_re, ln)
         if m:
-            last = (sec, m.group(1))
+            last = (sec, m.group(1)) if section_re else m.group(1)
             out[last] = m.group(2).strip()
             continue
         m = re.match(r"^\s+#\s?(.*)$", ln)
@@ -70,6 +54,16 @@ def _toml_comments(path) -> dict[tuple[str, str], str]:
             continue
         last = None
     return out
+
+
+def _field_comments(cls) -> dict[str, str]:
+    """The comment of every field in config.py (``name: type = default  # comment`` and its
+    continuation lines): the one source of the key documentation."""
+    return _comments(inspect.getsource(cls).splitlines(), r"^\s+(\w+): [^=]+=.*?#\s?(.*)$")
+
+
+def _toml_comments(path) -> dict[tuple[str, str], str]:
+    return _comments(path.read_text().splitlines(), r"^(\w+)\s*=.*?#\s?(.*)$", r"^\[(\w+)\]")
 
 
 @pytest.mark.parametrize("name", ["pf", "smoother", "ukf", "verify"])

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from simulate import calibration_pairs, make_store, simulate_measurements, simulate_odometry, simulate_trajectory
+from simulate import make_store, store_context, simulate_measurements, simulate_odometry, simulate_trajectory
 
 from carttrack.angles import angle_diff_rad
 from carttrack.config import MotionConfig
@@ -27,10 +27,7 @@ def store():
 
 @pytest.fixture(scope="module")
 def ctx(store):
-    rng = np.random.default_rng(123)
-    return StoreContext(store.ref_pos_m, store.ref_heading_rad,
-                        calibration_pairs(store, rng, n_videos=2, n_frames=300, outlier_prob=0.05,
-                                          sigma_heading_rad=HEADING_NOISE), None, 0)
+    return store_context(store, sigma_heading_rad=HEADING_NOISE)
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from carttrack.measurement import Measurements, Trajectory
 from carttrack.trackers import TRACKER_NAMES, StoreContext, make_tracker
 from carttrack.trackers.map_prior import MapPrior
 from carttrack.metrics import implausible_speed_fraction
-from simulate import (calibration_pairs, make_store, simulate_measurements,
+from simulate import (calibration_pairs, make_store, store_context, simulate_measurements,
                       simulate_trajectory)
 
 TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
@@ -25,9 +25,7 @@ def store():
 
 @pytest.fixture(scope="module")
 def ctx(store):
-    rng = np.random.default_rng(123)
-    return StoreContext(store.ref_pos_m, store.ref_heading_rad,
-                        calibration_pairs(store, rng, n_videos=2, n_frames=300, outlier_prob=0.05), None, 0)
+    return store_context(store)
 
 
 def pos_err(traj: Trajectory, truth) -> np.ndarray:
