@@ -92,8 +92,12 @@ def test_evaluate_rejects_unknown_tracker(tmp_path, tiny_dataset, capsys):
                     reason=f"needs the real EgoCart data at {SHARED} (absent here)")
 def test_real_video4_agrees_with_independent_scorer(tmp_path, capsys):
     out = tmp_path / "t.csv"
+    # Geometry off and a fresh cache: the check is the scorer's agreement, and this keeps the
+    # test at about a minute on 2 cores from nothing (with SIFT verification and odometry on
+    # and a cold cache it took most of CI's 20 minutes).
     assert main(["run", "4", "--data", str(SHARED), "--out", str(out), "--tracker", "none",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--no-verify", "--no-odometry",
+                 "--cache", str(tmp_path / "cache")]) == 0
     text = capsys.readouterr().out
     assert len(_rows(out)) == 3135
     p = subprocess.run([sys.executable, str(SHARED.parent / "tools" / "score_trajectory.py"),
