@@ -2,15 +2,30 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from carttrack.cache import CACHE_ENV
 from carttrack.data import FRAME_STEP, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, frame_name
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "egocart"
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _session_cache(tmp_path_factory):
+    """Every test that gives no ``--cache`` uses one cache of this session, never the user's
+    (whose real-data features would make the tests depend on what was run before)."""
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = str(tmp_path_factory.mktemp("carttrack-cache"))
+    yield
+    if before is None:
+        os.environ.pop(CACHE_ENV, None)
+    else:
+        os.environ[CACHE_ENV] = before
 
 
 def write_image(path: Path, seed: int, h: int = IMAGE_HEIGHT_PX, w: int = IMAGE_WIDTH_PX) -> None:
