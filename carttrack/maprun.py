@@ -115,7 +115,7 @@ class MapRunner:
         raw, cal = None, None
         if method.tracks and self.calibrate_covariance:
             from .uncertainty import calibrate_trajectory
-            raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, self.cache_dir)
+            raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, self.cache_dir, meas)
         return RunResult(video, meas, traj, self.map.reference, raw, cal)
 
 

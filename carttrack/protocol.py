@@ -441,7 +441,7 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                     raw, cal = None, None
                     if method.tracks and calibrate_covariance and traj.cov is not None:
                         from .uncertainty import calibrate_trajectory
-                        raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir)
+                        raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir, meas)
                     pe, oe = frame_errors(traj, video)
                     mlabel = f"{label}+odom" if odo and odometry == "both" and method.tracks else label
                     r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj, raw, cal)

@@ -69,5 +69,5 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     raw, cal = None, None
     if method.tracks and calibrate_covariance:
         from .uncertainty import calibrate_trajectory
-        raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir)
+        raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir, meas)
     return RunResult(video, meas, traj, reference, raw, cal)

@@ -23,6 +23,15 @@ Every tracker returns a per-frame (x_m, y_m, heading_rad) covariance. This modul
   whole video's errors (on EgoCart the heading errors of a video are offset by up to
   1.5 deg, its labels' own bias against the other videos'; a biased data association).
 
+  The position scale may depend on how well the track agrees with its own
+  measurements (:func:`disagreement_m`: per frame, the median over +-3 frames of the
+  distance from the tracked position to the nearest candidate of the localizer): a
+  scale per bin of that disagreement (bins at quantiles of the reference runs'), so a
+  stretch where the track has left every candidate (a wrong-aisle retrieval the tracker
+  followed or fought) gets a wider ellipse than one sitting on its candidates. The
+  number of bins (1: one scale for all frames) is chosen by leave-one-run-out inside
+  the reference runs, so the query is not used for it either.
+
 The fit (:func:`fit_covariance_calibration`) never sees the query: it runs the
 tracker on the **calibration pairs** of the store context (each reference video
 localized against the other reference videos, :func:`carttrack.protocol.calibration_pairs`),
@@ -62,7 +71,9 @@ HEADING_SCALE_GRID = POS_SCALE_GRID
 HEADING_FLOOR_GRID_RAD = tuple(float(x) for x in np.radians(np.linspace(0.0, 10.0, 51)))
 MAX_FIT_FRAMES = 8000   # frames used for a fit (evenly strided)
 MIN_FIT_FRAMES = 50
-VERSION = 1
+MAX_POS_BINS = 5          # disagreement bins of the position scale tried by the fit (1: one scale)
+DISAGREEMENT_HALF_WINDOW = 3   # frames on each side of the median of :func:`disagreement_m`
+VERSION = 2
 
 
 # --- measuring ------------------------------------------------------------------------
@@ -103,6 +114,22 @@ def heading_nees(heading_err_rad: np.ndarray, var_heading_rad2: np.ndarray) -> n
     v = np.asarray(var_heading_rad2, float)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(v > 0, e * e / v, np.where(e != 0, np.inf, 0.0))
+
+
+def disagreement_m(traj: Trajectory, meas) -> np.ndarray:
+    """(N,) metres: per frame of ``traj``, the median over the frames within
+    :data:`DISAGREEMENT_HALF_WINDOW` of the distance from the tracked position to the
+    nearest valid candidate of ``meas`` (the :class:`Measurements` it was tracked from)."""
+    from scipy.ndimage import median_filter
+    if len(meas) != len(traj) or tuple(meas.names) != tuple(traj.names):
+        raise ValueError(f"trajectory {traj.source or '(unnamed)'} ({len(traj)} frames) and measurements "
+                         f"{meas.source or '(unnamed)'} ({len(meas)} frames) are not of the same frames")
+    if len(traj) == 0:
+        return np.zeros(0)
+    d = np.linalg.norm(np.asarray(meas.pos_m, float) - traj.pos_m[:, None, :], axis=2)
+    d = np.where(np.asarray(meas.valid, bool), d, np.inf).min(axis=1)
+    w = DISAGREEMENT_HALF_WINDOW
+    return median_filter(d, size=2 * w + 1, mode="nearest") if w > 0 else d
 
 
 @dataclass(frozen=True)
@@ -187,6 +214,11 @@ class CovarianceCalibration:
     pos_floor_m: float = 0.0
     heading_scale: float = 1.0
     heading_floor_rad: float = 0.0
+    # position scale by disagreement bin (see :func:`disagreement_m`): ``pos_bin_scales[j]``
+    # for the frames with edges[j-1] < disagreement <= edges[j] (open at the ends), on top of
+    # ``pos_scale``; empty: the one ``pos_scale`` for every frame
+    pos_bin_edges_m: tuple = ()
+    pos_bin_scales: tuple = ()
     info: dict = field(default_factory=dict, compare=False)
     # the reference frames it was fitted on (an ErrorSample; None when read from the disk cache)
     sample: object | None = field(default=None, compare=False, repr=False)
@@ -200,39 +232,81 @@ class CovarianceCalibration:
             v = getattr(self, nm)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"CovarianceCalibration.{nm} must be finite and >= 0, got {v}")
+        edges = tuple(float(x) for x in self.pos_bin_edges_m)
+        scales = tuple(float(x) for x in self.pos_bin_scales)
+        object.__setattr__(self, "pos_bin_edges_m", edges)
+        object.__setattr__(self, "pos_bin_scales", scales)
+        if scales and len(scales) != len(edges) + 1:
+            raise ValueError(f"CovarianceCalibration: {len(scales)} bin scales for {len(edges)} bin edges "
+                             f"(expected {len(edges) + 1})")
+        if edges and not scales:
+            raise ValueError("CovarianceCalibration: bin edges without bin scales")
+        if not all(np.isfinite(e) and e >= 0 for e in edges) or any(b <= a for a, b in zip(edges, edges[1:])):
+            raise ValueError(f"CovarianceCalibration.pos_bin_edges_m must be finite, >= 0 and increasing, got {edges}")
+        if not all(np.isfinite(x) and x > 0 for x in scales):
+            raise ValueError(f"CovarianceCalibration.pos_bin_scales must be finite and > 0, got {scales}")
 
     @property
     def is_identity(self) -> bool:
         return self.pos_scale == 1.0 and self.heading_scale == 1.0 and self.pos_floor_m == 0 \
-            and self.heading_floor_rad == 0
+            and self.heading_floor_rad == 0 and not self.pos_bin_scales
 
-    def apply_cov(self, cov: np.ndarray) -> np.ndarray:
-        """(N, 3, 3) -> (N, 3, 3): D cov D + diag(floor^2) with D = diag(sqrt scales)."""
+    @property
+    def binned(self) -> bool:
+        """True when the position scale depends on the frame's disagreement (needs the measurements)."""
+        return bool(self.pos_bin_scales)
+
+    def pos_scales(self, disagreement: np.ndarray | None, n: int) -> np.ndarray:
+        """(n,) the position scale of every frame."""
+        if not self.binned:
+            return np.full(n, self.pos_scale)
+        if disagreement is None:
+            raise ValueError("this covariance calibration scales the position by the track's disagreement "
+                             "with its measurements: pass them")
+        f = np.asarray(disagreement, float)
+        if f.shape != (n,):
+            raise ValueError(f"disagreement has shape {f.shape}, expected ({n},)")
+        return self.pos_scale * np.asarray(self.pos_bin_scales)[np.searchsorted(self.pos_bin_edges_m, f, "left")]
+
+    def apply_cov(self, cov: np.ndarray, disagreement: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3, 3) -> (N, 3, 3): D cov D + diag(floor^2) with D = diag(sqrt scales), the
+        position scale of each frame from its ``disagreement`` (m) when :attr:`binned`."""
         c = np.asarray(cov, float)
         if c.ndim != 3 or c.shape[1:] != (3, 3):
             raise ValueError(f"covariance has shape {c.shape}, expected (N, 3, 3)")
-        d = np.sqrt(np.array([self.pos_scale, self.pos_scale, self.heading_scale]))
-        out = c * d[None, :, None] * d[None, None, :]
+        sp = np.sqrt(self.pos_scales(disagreement, len(c)))
+        d = np.stack([sp, sp, np.full(len(c), np.sqrt(self.heading_scale))], axis=1)
+        out = c * d[:, :, None] * d[:, None, :]
         out = out + np.diag([self.pos_floor_m ** 2, self.pos_floor_m ** 2, self.heading_floor_rad ** 2])[None]
         return out
 
-    def apply(self, traj: Trajectory) -> Trajectory:
-        """The trajectory with its covariance calibrated (unchanged without one)."""
+    def apply(self, traj: Trajectory, meas=None) -> Trajectory:
+        """The trajectory with its covariance calibrated (unchanged without one); ``meas``:
+        the measurements it was tracked from (needed when :attr:`binned`)."""
         if traj.cov is None:
             return traj
-        return replace(traj, cov=self.apply_cov(traj.cov),
+        f = disagreement_m(traj, meas) if self.binned and meas is not None else None
+        return replace(traj, cov=self.apply_cov(traj.cov, f),
                        extra={**traj.extra, "covariance_calibration": self.params()})
 
     def params(self) -> dict:
         return {"pos_scale": self.pos_scale, "pos_floor_m": self.pos_floor_m, "heading_scale": self.heading_scale,
-                "heading_floor_rad": self.heading_floor_rad}
+                "heading_floor_rad": self.heading_floor_rad, "pos_bin_edges_m": list(self.pos_bin_edges_m),
+                "pos_bin_scales": list(self.pos_bin_scales)}
+
+    def pos_scale_text(self) -> str:
+        if not self.binned:
+            return f"x{self.pos_scale:.2f}"
+        s = [self.pos_scale * x for x in self.pos_bin_scales]
+        return ("x" + "/".join(f"{x:.2f}" for x in s) + " by disagreement (bins at "
+                + ", ".join(f"{e:.2f}" for e in self.pos_bin_edges_m) + " m)")
 
     def summary(self) -> str:
         why = self.info.get("reason")
         if why:
             return f"not calibrated ({why})"
         fit = self.info.get("fit_coverage", {})
-        return (f"position x{self.pos_scale:.2f} + ({self.pos_floor_m:.3f} m)^2, heading x{self.heading_scale:.2f} "
+        return (f"position {self.pos_scale_text()} + ({self.pos_floor_m:.3f} m)^2, heading x{self.heading_scale:.2f} "
                 f"+ ({np.degrees(self.heading_floor_rad):.2f} deg)^2; fitted on {self.info.get('frames', 0)} frames "
                 f"of {self.info.get('runs', 0)} reference runs (each tracked with a tracker calibrated on the other "
                 f"reference videos only; their 95 %/68 % position coverage {_pct(fit.get('pos_cover_95'))}/"
@@ -297,20 +371,25 @@ class ErrorSample:
     heading_err_rad: np.ndarray
     var_heading: np.ndarray
     run: np.ndarray | None = None   # (N,) int: which reference run (video) each frame is of; None: one run
+    disagreement_m: np.ndarray | None = None   # (N,) :func:`disagreement_m` of each frame; None: not known
 
     @classmethod
-    def of(cls, runs: list[tuple[Trajectory, object]]) -> "ErrorSample":
-        pe, cp, he, vh, ri = [], [], [], [], []
-        for i, (traj, video) in enumerate(runs):
+    def of(cls, runs: list[tuple]) -> "ErrorSample":
+        """From ``(trajectory, labelled video)`` or ``(trajectory, labelled video,
+        measurements)`` runs (with the measurements of every run: the disagreement too)."""
+        pe, cp, he, vh, ri, dg = [], [], [], [], [], []
+        for i, (traj, video, *meas) in enumerate(runs):
             p, h = _check_truth(traj, video.pos_m, video.heading_rad)
             pe.append(traj.pos_m - p)
             cp.append(traj.cov[:, :2, :2])
             he.append(angle_diff_rad(traj.heading_rad, h))
             vh.append(traj.cov[:, 2, 2])
             ri.append(np.full(len(traj), i))
+            dg.append(disagreement_m(traj, meas[0]) if meas and meas[0] is not None else None)
         if not pe:
             return cls(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros(0), np.zeros(0, int))
-        return cls(np.concatenate(pe), np.concatenate(cp), np.concatenate(he), np.concatenate(vh), np.concatenate(ri))
+        return cls(np.concatenate(pe), np.concatenate(cp), np.concatenate(he), np.concatenate(vh), np.concatenate(ri),
+                   None if any(d is None for d in dg) else np.concatenate(dg))
 
     def offsets(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Per run the median position error (R, 2) and median heading error (R,): the
@@ -329,8 +408,62 @@ class ErrorSample:
         if len(self) <= n_max:
             return self
         i = np.linspace(0, len(self) - 1, n_max).round().astype(int)
+        return self.subset(i)
+
+    def subset(self, i) -> "ErrorSample":
+        """The frames ``i`` (indices or a boolean mask)."""
         return ErrorSample(self.pos_err_m[i], self.cov_pos[i], self.heading_err_rad[i], self.var_heading[i],
-                           None if self.run is None else self.run[i])
+                           None if self.run is None else self.run[i],
+                           None if self.disagreement_m is None else self.disagreement_m[i])
+
+
+def _fit_pos_bins(s: ErrorSample, n_bins: int, floor_m: float, levels):
+    """``(edges, scales, loss)`` of a position scale per disagreement bin (edges at the
+    quantiles of ``s``'s finite disagreements), or None when a bin would hold fewer than
+    :data:`MIN_FIT_FRAMES` frames."""
+    f = s.disagreement_m
+    fin = f[np.isfinite(f)]
+    if n_bins > 1 and len(fin) == 0:
+        return None
+    edges = np.unique(np.quantile(fin, np.arange(1, n_bins) / n_bins)) if n_bins > 1 else np.zeros(0)
+    if len(edges) != n_bins - 1:
+        return None
+    b = np.searchsorted(edges, f, "left")
+    scales, loss = [], 0.0
+    for j in range(n_bins):
+        m = b == j
+        if m.sum() < MIN_FIT_FRAMES:
+            return None
+        a, _, lj = _grid_fit(_pos_nees_grid(s.pos_err_m[m], s.cov_pos[m]), POS_SCALE_GRID, (floor_m,), 2, levels)
+        scales.append(a)
+        loss += lj * m.mean()
+    return tuple(float(e) for e in edges), tuple(scales), float(loss)
+
+
+def _coverage_loss(nees: np.ndarray, dof: int, levels) -> float:
+    return float(sum((coverage(nees, lv, dof) - lv) ** 2 for lv in levels))
+
+
+def _choose_pos_bins(s: ErrorSample, floor_m: float, levels) -> tuple[int, dict]:
+    """The number of disagreement bins (1..:data:`MAX_POS_BINS`) whose fit on all runs but
+    one best matches ``levels`` on the run left out, summed over the runs (fewer bins on a tie)."""
+    eye = np.eye(2)[None]
+    losses: dict[int, float] = {}
+    for nb in range(1, MAX_POS_BINS + 1):
+        total = 0.0
+        for r in np.unique(s.run):
+            fit = _fit_pos_bins(s.subset(s.run != r), nb, floor_m, levels)
+            if fit is None:
+                total = np.inf
+                break
+            edges, scales, _ = fit
+            test = s.subset(s.run == r)
+            k = np.asarray(scales)[np.searchsorted(edges, test.disagreement_m, "left")]
+            total += _coverage_loss(position_nees(test.pos_err_m, k[:, None, None] * test.cov_pos
+                                                  + floor_m ** 2 * eye), 2, levels)
+        losses[nb] = float(total)
+    best = min(losses, key=lambda nb: (losses[nb], nb))
+    return best, losses
 
 
 def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibration:
@@ -353,10 +486,18 @@ def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibra
     pa, pb, ploss = _grid_fit(_pos_nees_grid(s.pos_err_m, s.cov_pos), POS_SCALE_GRID, pos_floors, 2, levels)
     ha, hb, hloss = _grid_fit(_heading_nees_grid(s.heading_err_rad, s.var_heading), HEADING_SCALE_GRID,
                               heading_floors, 1, levels)
+    bins_info: dict = {}
     cal = CovarianceCalibration(pa, pb, ha, hb)
+    if off is not None and s.disagreement_m is not None:
+        n_bins, inner = _choose_pos_bins(s, pb, levels)
+        bins_info = {"pos_bins": n_bins, "pos_bins_inner_loss": {str(k): v for k, v in inner.items()}}
+        if n_bins > 1:
+            edges, scales, ploss = _fit_pos_bins(s, n_bins, pb, levels)
+            cal = CovarianceCalibration(1.0, pb, ha, hb, edges, scales)
     raw = FrameNEES(position_nees(sample.pos_err_m, sample.cov_pos), heading_nees(sample.heading_err_rad,
                                                                                   sample.var_heading))
-    after = FrameNEES(position_nees(sample.pos_err_m, pa * sample.cov_pos + pb * pb * eye),
+    k = cal.pos_scales(sample.disagreement_m if cal.binned else None, len(sample))
+    after = FrameNEES(position_nees(sample.pos_err_m, k[:, None, None] * sample.cov_pos + pb * pb * eye),
                       heading_nees(sample.heading_err_rad, ha * sample.var_heading + hb * hb))
     ca, cr = CoverageStats.from_nees(after), CoverageStats.from_nees(raw)
     fit_cov = {**{k: v for k, v in asdict(ca).items() if "cover" in k},
@@ -365,15 +506,17 @@ def fit_from_errors(sample: ErrorSample, levels=FIT_LEVELS) -> CovarianceCalibra
                                       ("heading_scale", ha, HEADING_SCALE_GRID),
                                       ("heading_floor_rad", hb, heading_floors))
                if len(grid) > 1 and (v == grid[-1] or (v == grid[0] and "scale" in nm))]
+    at_edge += [f"pos_bin_scale[{j}]" for j, v in enumerate(cal.pos_bin_scales)
+                if v in (POS_SCALE_GRID[0], POS_SCALE_GRID[-1])]
     if at_edge:
         log.warning("covariance calibration: %s at the edge of the grid", ", ".join(at_edge))
     return replace(cal, info={"frames": len(sample), "levels": list(levels), "loss_pos": ploss, "loss_heading": hloss,
                               "fit_coverage": fit_cov, "at_grid_edge": at_edge,
-                              "floors": "fitted" if off is None else "run offsets"}, sample=sample)
+                              "floors": "fitted" if off is None else "run offsets", **bins_info}, sample=sample)
 
 
-def fit_from_runs(runs: list[tuple[Trajectory, object]], levels=FIT_LEVELS) -> CovarianceCalibration:
-    """:func:`fit_from_errors` on (trajectory, labelled video) pairs pooled."""
+def fit_from_runs(runs: list[tuple], levels=FIT_LEVELS) -> CovarianceCalibration:
+    """:func:`fit_from_errors` on (trajectory, labelled video[, measurements]) runs pooled."""
     cal = fit_from_errors(ErrorSample.of(runs), levels)
     return replace(cal, info={**cal.info, "runs": len(runs)})
 
@@ -422,9 +565,10 @@ def _context_key(tracker: str, context, levels) -> str:
     return h.hexdigest()[:24]
 
 
-def reference_runs(tracker: str, context) -> list[tuple[Trajectory, object]]:
+def reference_runs(tracker: str, context) -> list[tuple[Trajectory, object, object]]:
     """Each calibration pair tracked by ``tracker`` built from a context that holds the
-    *other* pairs only (calibration and map): the reference runs a fit uses."""
+    *other* pairs only (calibration and map): the reference runs a fit uses, as
+    ``(trajectory, labelled video, the measurements it was tracked from)``."""
     from .trackers import make_tracker
     pairs = list(context.calibration)
     runs = []
@@ -436,7 +580,7 @@ def reference_runs(tracker: str, context) -> list[tuple[Trajectory, object]]:
                       ref_heading_rad=np.concatenate([v.heading_rad for _, v in others]), calibration=others)
         traj = make_tracker(tracker, sub).track(meas)
         if traj.cov is not None and video.labelled:
-            runs.append((traj, video))
+            runs.append((traj, video, meas))
     return runs
 
 
@@ -476,22 +620,25 @@ def _read(path: Path) -> CovarianceCalibration | None:
         return None
     try:
         d = json.loads(path.read_text())
-        return CovarianceCalibration(**{k: float(v) for k, v in d["params"].items()}, info=dict(d["info"]))
+        p = dict(d["params"])
+        bins = {k: tuple(float(x) for x in p.pop(k)) for k in ("pos_bin_edges_m", "pos_bin_scales")}
+        return CovarianceCalibration(**{k: float(v) for k, v in p.items()}, **bins, info=dict(d["info"]))
     except (ValueError, KeyError, TypeError, OSError) as e:
         log.warning("%s: damaged covariance calibration (%s); refitting", path, e)
         return None
 
 
-def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Path | None = None):
+def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Path | None = None, meas=None):
     """``(raw, calibrated, calibration)`` of a tracker's output in the store of
     ``context``: ``raw`` is None (and ``calibrated`` is ``traj``) when there was nothing
-    to calibrate (no covariance, no calibration pairs: ``calibration.info["reason"]``)."""
+    to calibrate (no covariance, no calibration pairs: ``calibration.info["reason"]``).
+    ``meas``: the measurements ``traj`` was tracked from (for a calibration by disagreement)."""
     if traj.cov is None:
         return None, traj, CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
     cal = fit_covariance_calibration(tracker, context, cache_dir)
     if cal.info.get("reason"):
         return None, traj, cal
-    return traj, cal.apply(traj), cal
+    return traj, cal.apply(traj, meas), cal
 
 
 def calibration_line(cal: CovarianceCalibration | None) -> str:

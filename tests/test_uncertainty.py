@@ -214,7 +214,8 @@ def test_reference_runs_track_each_pair_with_the_others_only(fake_tracker):
     ctx = StoreContext(np.concatenate([v.pos_m for _, v in pairs]), np.concatenate([v.heading_rad for _, v in pairs]),
                        pairs, None, 0)
     runs = U.reference_runs("smoother", ctx)
-    assert [v.video_id for _, v in runs] == [0, 1, 2]
+    assert [v.video_id for _, v, _ in runs] == [0, 1, 2]
+    assert all(m is p[0] for (_, _, m), p in zip(runs, pairs))  # with the measurements each was tracked from
     for tracked, calib, n_map in fake_tracker:
         assert tracked not in calib and len(calib) == 2 and n_map == 800  # its own poses not in the map either
     cal = U.fit_covariance_calibration("smoother", ctx)
@@ -356,3 +357,82 @@ def test_plot_draws_95_percent_ellipses(tmp_path):
     assert sorted([es[0].width, es[0].height]) == pytest.approx([2 * k * 0.5, 2 * k * 1.0])
     plot_reliability(ax, {"a": [(0.5, 0.4), (0.95, 0.9)], "a (raw)": [(0.5, 0.2), (0.95, 0.5)]})
     plt.close(fig)
+
+
+# --- the position scale by disagreement with the measurements --------------------------
+
+def _meas_at(names, pos_m_cands, valid=None):
+    n, k = pos_m_cands.shape[:2]
+    return Measurements(tuple(names), np.arange(n) / 3.0, pos_m_cands, np.zeros((n, k)), np.ones((n, k)),
+                        np.ones((n, k), bool) if valid is None else valid, source="test")
+
+
+def test_disagreement_is_the_windowed_median_distance_to_the_nearest_candidate():
+    n = 12
+    traj = _traj(np.zeros((n, 2)), np.zeros(n), _cov3(np.tile(np.eye(2), (n, 1, 1)), np.ones(n)))
+    cands = np.zeros((n, 2, 2))
+    cands[:, 0, 0] = np.arange(n, dtype=float)      # candidate 0: i m away
+    cands[:, 1, 1] = 5.0                            # candidate 1: 5 m away
+    cands[3, 1, 1] = 0.5                            # ... but 0.5 m at frame 3, where it is padding
+    valid = np.ones((n, 2), bool)
+    valid[3, 1] = False
+    meas = _meas_at(traj.names, cands, valid)
+    raw = np.minimum(np.arange(n, dtype=float), 5.0)
+    padded = np.concatenate([[raw[0]] * 3, raw, [raw[-1]] * 3])   # the window repeats the end frames
+    want = np.array([np.median(padded[i:i + 7]) for i in range(n)])
+    assert np.allclose(U.disagreement_m(traj, meas), want)
+    with pytest.raises(ValueError, match="not of the same frames"):
+        U.disagreement_m(traj, _meas_at(traj.names[:-1], cands[:-1]))
+
+
+def _hetero_run(rng, n=1500, bad_every=5, stretch=30):
+    """A run whose stated std is 0.1 m everywhere, but the errors are 0.2 m where the track
+    sits on its candidates and 1.0 m in stretches where it is 2-4 m from all of them."""
+    truth = np.cumsum(rng.normal(0, 0.1, (n, 2)), 0)
+    bad = (np.arange(n) // stretch) % bad_every == 0
+    err = rng.standard_normal((n, 2)) * np.where(bad, 1.0, 0.2)[:, None]
+    track = truth + err
+    ang = rng.uniform(-np.pi, np.pi, n)
+    r = np.where(bad, rng.uniform(2, 4, n), rng.uniform(0.02, 0.1, n))
+    cands = (track + r[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1))[:, None, :]
+    names = tuple(f"f{i}" for i in range(n))
+    traj = Trajectory(names, np.arange(n) / 3.0, track, np.zeros(n), _cov3(np.tile(0.01 * np.eye(2), (n, 1, 1)),
+                                                                            np.ones(n)))
+    return traj, _Video(0, truth, np.zeros(n)), _meas_at(names, cands), bad
+
+
+def test_calibration_by_disagreement_widens_the_stretches_off_the_candidates():
+    rng = np.random.default_rng(11)
+    runs = [_hetero_run(rng) for _ in range(3)]
+    cal = U.fit_from_runs([r[:3] for r in runs])
+    assert cal.binned and cal.info["pos_bins"] >= 2
+    assert cal.info["pos_bins_inner_loss"]["1"] > cal.info["pos_bins_inner_loss"][str(cal.info["pos_bins"])]
+    one = U.fit_from_runs([r[:2] for r in runs])        # without the measurements: one scale
+    assert not one.binned
+    traj, video, meas, bad = _hetero_run(rng)            # fresh draws
+    out = cal.apply(traj, meas)
+    n = U.position_nees(traj.pos_m - video.pos_m, out.cov[:, :2, :2])
+    for m in (bad, ~bad):                                # nominal on both kinds of frames
+        assert U.coverage(n[m], 0.95, 2) == pytest.approx(0.95, abs=0.03)
+        assert U.coverage(n[m], 0.68, 2) == pytest.approx(0.68, abs=0.05)
+    flat = U.position_nees(traj.pos_m - video.pos_m, one.apply(traj).cov[:, :2, :2])
+    assert U.coverage(flat[bad], 0.95, 2) < 0.85 and U.coverage(flat[~bad], 0.95, 2) > 0.99  # one scale cannot
+    assert out.cov[bad, 0, 0].min() > 10 * out.cov[~bad, 0, 0].max()
+    with pytest.raises(ValueError, match="pass them"):
+        cal.apply(traj)
+    assert "by disagreement (bins at" in cal.summary()
+
+
+def test_binned_calibration_checks_its_bins_and_reads_back_from_the_disk(tmp_path):
+    import json
+    for kw in ({"pos_bin_edges_m": (1.0,), "pos_bin_scales": (1.0,)}, {"pos_bin_edges_m": (1.0,)},
+               {"pos_bin_edges_m": (2.0, 1.0), "pos_bin_scales": (1.0, 2.0, 3.0)},
+               {"pos_bin_edges_m": (1.0,), "pos_bin_scales": (1.0, 0.0)}):
+        with pytest.raises(ValueError, match="bin"):
+            U.CovarianceCalibration(**kw)
+    cal = U.CovarianceCalibration(1.0, 0.05, 2.0, 0.01, (0.1, 0.5), (2.0, 4.0, 9.0))
+    assert np.allclose(cal.pos_scales(np.array([0.0, 0.1, 0.3, 0.5, 7.0, np.inf]), 6), [2, 2, 4, 4, 9, 9])
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"params": cal.params(), "info": {}}))
+    assert U._read(p) == cal
+    assert U._read(p).params() == cal.params()
