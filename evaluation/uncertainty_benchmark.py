@@ -92,7 +92,7 @@ def fitted(ev, method: str) -> str:
             continue
         f = c.info["fit_coverage"]
         refs = ",".join(str(x) for x in ev.videos if x != v)
-        rows.append(f"| {v} | {refs} | {c.pos_scale:.2f} | {c.pos_floor_m:.3f} | {c.heading_scale:.2f} | "
+        rows.append(f"| {v} | {refs} | {c.pos_scale_text()} | {c.pos_floor_m:.3f} | {c.heading_scale:.2f} | "
                     f"{np.degrees(c.heading_floor_rad):.2f} | {c.info['frames']} | "
                     f"{100 * f['raw_pos_cover_95']:.1f} / {100 * f['raw_pos_cover_68']:.1f} % | "
                     f"{100 * f['pos_cover_95']:.1f} / {100 * f['pos_cover_68']:.1f} % | "
