@@ -158,6 +158,22 @@ def test_smoother_marginals_shrink_with_measurements(store, ctx, noisy):
     assert np.trace(t2.cov[115, :2, :2]) > 2 * np.trace(traj.cov[115, :2, :2])
 
 
+def test_max_mixture_marginals_keep_the_measurements(store, ctx, noisy, tmp_path):
+    """Max-mixture stops when the association repeats; its covariances must still be the
+    marginals of the graph its estimate optimises (with the unaries), not of the motion
+    factors alone (there every frame's std grows with its distance from the anchor at frame
+    0: tens of metres, and on EgoCart video 6 a singular system)."""
+    tr, meas = noisy
+    cfg = tmp_path / "smoother.toml"
+    cfg.write_text('[smoother]\nassociation = "max-mixture"\n')
+    c = StoreContext(ctx.ref_pos_m, ctx.ref_heading_rad, ctx.calibration, cfg, ctx.seed)
+    traj = make_tracker("smoother", c).track(meas)
+    assert traj.extra["rounds"] < load_config("smoother", cfg).smoother.iterations  # it converged
+    assert np.median(pos_err(traj, tr)) < 0.4
+    sd = np.sqrt(traj.cov[:, 0, 0])
+    assert np.median(sd) < 0.3 and sd.max() < 1.0
+
+
 # --- determinism ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", TRACKERS)

@@ -409,20 +409,23 @@ class SmootherTracker:
         graph.add(weak)
         for rounds in range(1, (sc.iterations if max_rounds is None else max_rounds) + 1):
             # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
-            graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
-            graph.add(weak)
+            g = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
+            g.add(weak)
             if sc.association == "em":
                 for f in fac.em_unaries(est, sc.min_responsibility).values():
-                    graph.add(f)
+                    g.add(f)
             else:
                 k, inlier = terms.best_component(est[:, :2], est[:, 2])
                 sel = np.where(inlier, k, -1)
                 if chosen is not None and np.array_equal(sel, chosen):
+                    # converged: ``graph`` stays the one ``values`` optimise, with its unaries (the
+                    # marginals of the motion factors alone would ignore every measurement)
                     converged = True
                     break
                 chosen = sel
                 for i in np.nonzero(sel >= 0)[0]:
-                    graph.add(fac.unary(int(i), int(sel[i])))
+                    g.add(fac.unary(int(i), int(sel[i])))
+            graph = g
             values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
             new = _poses(values, n)
             step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
