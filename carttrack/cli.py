@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synthetic-size", choices=("small", "default"), default="default",
                    help="size of the built-in synthetic store used when no dataset is given")
     cli_maps.add_run_options(p)  # storemap (issue 14): --map, --frames, --every, --format
+    p.add_argument("--cnn-precision", choices=("float32", "int8"), default="float32",
+                   help="int8: localizer cnn's network quantized to int8, calibrated on frames of the reference "
+                        "videos (~1.8x less CPU; accuracy in evaluation/results_speed.md; own feature cache)")
     _verify_args(p)
     cli_maps.add_covariance_arg(p)
     _common(p)
@@ -192,7 +195,11 @@ def cmd_run(args) -> int:
     from .methods import Method, calibration_note
     from .metrics import error_stats
     from .run import run_video
+    if args.cnn_precision != "float32" and args.localizer != "cnn":
+        raise CarttrackError(f"--cnn-precision {args.cnn_precision} is for --localizer cnn only")
     if args.map is not None or args.frames is not None or args.every is not None:  # storemap (issue 14)
+        if args.cnn_precision != "float32":
+            raise CarttrackError("--cnn-precision int8 is not available with --map (the map holds float32 features)")
         return cli_maps.cmd_run_map(args, _check_outputs, _check_tracker_options, _dataset, _plot_map_run)
     if args.video is None:
         raise CarttrackError("give VIDEO (a video number of --data), or --map STORE.ctmap --frames PATH")
@@ -208,7 +215,8 @@ def cmd_run(args) -> int:
     res = run_video(ds, args.video, args.localizer, args.tracker, args.k, cache, args.seed, args.config,
                     progress=not args.no_progress, verify=False if args.no_verify else None,
                     verify_config=args.verify_config, odometry=not args.no_odometry,
-                    odometry_config=args.odometry_config, calibrate_covariance=not args.no_calibrate_covariance)
+                    odometry_config=args.odometry_config, calibrate_covariance=not args.no_calibrate_covariance,
+                    cnn_precision=args.cnn_precision)
     write_trajectory_as(out, res.trajectory, args.format)
     ev = res.measurements.evidence
     verified = ("off" if ev is None else f"on ({100 * ev.verified.any(axis=1).mean():.1f}% of frames with a verified "

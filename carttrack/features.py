@@ -50,6 +50,7 @@ def read_image_rgb(path: Path, name: str | None = None, size_wh=IMAGE_SIZE_WH) -
 
 
 BACKENDS = ("onnx", "torch")
+PRECISIONS = ("float32", "int8")
 
 
 class EfficientNetLite0:
@@ -62,6 +63,14 @@ class EfficientNetLite0:
     export), so the cache key (:attr:`params`) does not name the backend.
     ``batch_size`` and ``threads`` default to the layout measured fastest per backend
     (``evaluation/results_speed.md``).
+
+    ``precision="int8"`` (ONNX Runtime only) runs the model statically quantized to int8
+    (:mod:`carttrack.quantize`), its activation ranges calibrated on the images
+    ``calibration`` (paths; e.g. :func:`carttrack.quantize.calibration_sample` of the
+    reference videos' frames): about 1.8x less CPU per image; its descriptors are not the
+    float ones (cosine ~0.995), so :attr:`params` (the cache key) names the precision,
+    the calibration images' content and the quantization settings. Accuracy measured
+    leave-one-video-out in ``evaluation/results_speed.md``.
     """
 
     name = "effnet-lite0"
@@ -71,9 +80,21 @@ class EfficientNetLite0:
     DEFAULT_LAYOUT = {"torch": (32, None), "onnx": (8, 2)}  # backend -> (batch size, threads)
 
     def __init__(self, batch_size: int | None = None, size_wh=IMAGE_SIZE_WH, threads: int | None = None,
-                 backend: str = "onnx", cache_dir: Path | None = None):
+                 backend: str = "onnx", cache_dir: Path | None = None, precision: str = "float32",
+                 calibration: Sequence[Path] | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; choose from {', '.join(PRECISIONS)}")
+        if precision == "int8" and backend != "onnx":
+            raise ValueError("precision int8 runs on ONNX Runtime only (backend onnx)")
+        if precision == "int8" and not calibration:
+            raise ValueError("precision int8 needs calibration images (paths)")
+        if precision != "int8" and calibration:
+            raise ValueError("calibration images are for precision int8 only")
+        self.precision = precision
+        self.calibration = [Path(p) for p in calibration] if calibration else None
+        self._calibration_key = None
         bs, th = self.DEFAULT_LAYOUT[backend]
         self.backend = backend
         self.batch_size = int(batch_size or bs)
@@ -95,8 +116,19 @@ class EfficientNetLite0:
         if self._weights is None:
             self._weights = file_sha256(self._weights_path())[:16]
         # batch size, threads and backend do not change the output, so they are not part of the key
-        return {"model": "efficientnet-lite0", "weights": self._weights, "size_wh": list(self.size_wh),
-                "norm": [self.MEAN, self.STD], "pool": "avg", "l2": True, "v": 1}
+        p = {"model": "efficientnet-lite0", "weights": self._weights, "size_wh": list(self.size_wh),
+             "norm": [self.MEAN, self.STD], "pool": "avg", "l2": True, "v": 1}
+        if self.precision == "int8":  # another model: another key (float keys stay as they were)
+            from .quantize import QUANT
+            if self._calibration_key is None:
+                self._calibration_key = images_key(self.calibration, [p_.name for p_ in self.calibration])
+            p.update(precision="int8", calibration=self._calibration_key, quant=QUANT)
+        return p
+
+    def float_twin(self) -> "EfficientNetLite0":
+        """The float32 ONNX extractor of the same model and input size (what int8 quantizes)."""
+        return EfficientNetLite0(batch_size=self.batch_size, size_wh=self.size_wh, threads=self.threads,
+                                 cache_dir=self.cache_dir)
 
     def model(self):
         if self._model is None:
@@ -113,8 +145,9 @@ class EfficientNetLite0:
     def session(self):
         """The ONNX Runtime session (exported and verified on first use)."""
         if self._session is None:
-            from .inference import load_or_export
-            self._session = load_or_export(self, self.cache_dir, self.threads)
+            from .inference import load_or_export, load_or_quantize
+            load = load_or_quantize if self.precision == "int8" else load_or_export
+            self._session = load(self, self.cache_dir, self.threads)
         return self._session
 
     def feature_maps(self, batch_rgb: np.ndarray):

@@ -165,3 +165,58 @@ def load_or_export(extractor, cache_dir: Path | None, threads: int | None):
         atomic_write_bytes(path, data)
         log.info("ONNX model written to %s", path)
     return session
+
+
+INT8_MIN_COS = 0.95  # least cosine between int8 and float descriptors on the calibration images
+_QUANTIZED: dict[str, bytes] = {}  # int8 model key -> model bytes, for runs without a cache
+
+
+def _float_model_bytes(extractor, cache_dir: Path | None, threads: int | None) -> bytes:
+    """The verified float ONNX model of ``extractor`` (exported first if needed)."""
+    load_or_export(extractor, cache_dir, threads)
+    key = f"{extractor.name}-{model_key(extractor.params)}"
+    if cache_dir is not None:
+        path = Path(cache_dir) / "models" / "onnx" / f"{key}.onnx"
+        if path.is_file():
+            return path.read_bytes()
+    return _VERIFIED[key]
+
+
+def load_or_quantize(extractor, cache_dir: Path | None, threads: int | None):
+    """An ONNX Runtime session of ``extractor``'s int8 model (``precision="int8"``): from
+    the cache, else the verified float model quantized (:func:`carttrack.quantize.quantize_model`)
+    on the extractor's calibration images, checked (every calibration image's int8
+    descriptor within cosine :data:`INT8_MIN_COS` of the float one) and written
+    atomically. Keyed by the float model's key, the calibration images' content and
+    :data:`carttrack.quantize.QUANT`."""
+    from . import quantize
+    twin = extractor.float_twin()
+    key = f"{extractor.name}-int8-{stable_hash({'float': model_key(twin.params), 'params': extractor.params})}"
+    path = Path(cache_dir) / "models" / "onnx" / f"{key}.onnx" if cache_dir is not None else None
+    if path is None and key in _QUANTIZED:
+        return make_session(_QUANTIZED[key], threads)
+    if path is not None and path.is_file():
+        try:
+            return make_session(path, threads)
+        except Exception as e:  # a damaged file: quantize again
+            log.warning("unreadable int8 model %s (%s): quantizing again", path, type(e).__name__)
+    images = quantize.calibration_images(extractor.calibration, extractor.size_wh)
+    log.info("quantizing %s to int8 on %d calibration images", extractor.name, len(images))
+    data = quantize.quantize_model(_float_model_bytes(twin, cache_dir, threads), images)
+    try:
+        session = make_session(data, threads)
+    except Exception as e:
+        raise ModelExportError(f"ONNX Runtime cannot load the int8 {extractor.name}: "
+                               f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+    ref = np.concatenate([_l2(run_session(twin.session(), images[i:i + 8])) for i in range(0, len(images), 8)])
+    got = np.concatenate([_l2(run_session(session, images[i:i + 8])) for i in range(0, len(images), 8)])
+    cos = float(np.min(np.sum(ref * got, axis=1)))
+    if not cos >= INT8_MIN_COS:
+        raise ModelExportError(f"int8 {extractor.name} is off the float model on its calibration images "
+                               f"(least cosine {cos:.3f} < {INT8_MIN_COS}): rejected")
+    log.info("int8 model checked: least cosine to float %.4f on %d calibration images", cos, len(images))
+    _QUANTIZED[key] = data
+    if path is not None:
+        atomic_write_bytes(path, data)
+        log.info("int8 model written to %s", path)
+    return session

@@ -183,7 +183,8 @@ def _fit_record(loc, video: Video, refs: list[Video], cpu_s: float, wall_s: floa
 # --- the trackers' store context ----------------------------------------------------
 
 def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k: int, seed: int = 0,
-                      progress: bool = False, geometry=None, odometry=None) -> list[tuple[Measurements, Video]]:
+                      progress: bool = False, geometry=None, odometry=None,
+                      localizer_options: dict | None = None) -> list[tuple[Measurements, Video]]:
     """Leave-one-video-out *inside* the reference set: each reference video localized
     against the other reference videos, with its ground truth, for tracker calibration.
     With ``geometry`` (a :class:`carttrack.geometry.service.GeometricVerification`)
@@ -196,11 +197,12 @@ def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k:
     With a ``cache_dir`` the pairs' localizations are kept on disk
     (:class:`FoldLocalizer` with ``persist``: keyed by the localizer's source, K and the
     images and labels of the pair's videos), so a later run against the same references
-    reads them instead of searching every reference video again."""
+    reads them instead of searching every reference video again. ``localizer_options``
+    go to :func:`carttrack.localizers.registry.make_localizer` (the query's localizer's)."""
     pairs = []
     if len(reference) < 2:
         return pairs
-    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=cache_dir is not None)
+    folds = FoldLocalizer(cache_dir, k, seed, progress, persist=cache_dir is not None, **(localizer_options or {}))
     for r in reference:
         others = [o for o in reference if o is not r]
         meas = folds.localize(localizer_name, r, others).measurements
@@ -214,12 +216,13 @@ def calibration_pairs(localizer_name: str, reference: list[Video], cache_dir, k:
 
 def store_context(localizer_name: str, reference: list[Video], cache_dir, k: int, seed: int = 0,
                   config_path: Path | None = None, calibrate: bool = True, progress: bool = False,
-                  geometry=None, odometry=None) -> StoreContext:
+                  geometry=None, odometry=None, localizer_options: dict | None = None) -> StoreContext:
     """What a tracker knows of the store: the reference poses and, with ``calibrate``, the
-    calibration pairs of :func:`calibration_pairs`."""
+    calibration pairs of :func:`calibration_pairs` (``localizer_options``: the localizer's)."""
     return StoreContext(np.concatenate([v.pos_m for v in reference]),
                         np.concatenate([v.heading_rad for v in reference]),
-                        calibration_pairs(localizer_name, reference, cache_dir, k, seed, progress, geometry, odometry)
+                        calibration_pairs(localizer_name, reference, cache_dir, k, seed, progress, geometry, odometry,
+                                          localizer_options)
                         if calibrate else [], config_path, seed, cache_dir)
 
 

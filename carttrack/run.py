@@ -31,7 +31,7 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
               cache_dir: Path | None = None, seed: int = 0, config_path: Path | None = None,
               progress: bool = False, verify: bool | None = None, verify_config: Path | None = None,
               odometry: bool = True, odometry_config: Path | None = None,
-              calibrate_covariance: bool = True) -> RunResult:
+              calibrate_covariance: bool = True, cnn_precision: str = "float32") -> RunResult:
     """``tracker``: a ``--tracker`` option (a tracker name, or ``tc``: the temporal-constraint
     search, see :mod:`carttrack.methods`); ``verify``: geometric verification of the
     candidates (None: on for the retrieval localizers); ``verify_config``: its TOML
@@ -41,12 +41,23 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     tracker); ``odometry_config``: its TOML (default: ``configs/odometry.toml``'s values).
     ``calibrate_covariance``: the tracker's covariance goes through a
     :class:`carttrack.uncertainty.CovarianceCalibration` fitted on the calibration pairs
-    (the reference videos only; see :func:`carttrack.uncertainty.calibrate_trajectory`)."""
+    (the reference videos only; see :func:`carttrack.uncertainty.calibrate_trajectory`).
+    ``cnn_precision``: ``"int8"`` runs localizer ``cnn``'s network quantized to int8
+    (:class:`carttrack.features.EfficientNetLite0`), calibrated on
+    :func:`carttrack.quantize.calibration_sample` of the reference videos' frames (images
+    only), for the query and the calibration pairs alike."""
     method = Method.from_option(localizer, tracker)
     video = dataset.video(video_id)
     reference = reference_for(dataset, video_id)
     geometry = make_geometry(cache_dir, verify_config, progress, seed) if verify_default(localizer, verify) else None
-    loc = make_localizer(localizer, cache_dir, k=k, progress=progress, seed=seed)
+    options = {}
+    if cnn_precision != "float32":
+        if localizer != "cnn":
+            raise ValueError(f"cnn_precision {cnn_precision} is for localizer cnn only (got {localizer})")
+        from .quantize import calibration_sample
+        options = {"precision": cnn_precision,
+                   "calibration": calibration_sample([p for r in reference for p in r.image_paths])}
+    loc = make_localizer(localizer, cache_dir, k=k, progress=progress, seed=seed, **options)
     loc.fit(reference)
     meas = search(loc, video, method.search)
     if geometry is not None:
@@ -64,7 +75,7 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
             log.warning("tracker %s on localizer %s: default measurement scales (no calibration refits)",
                         tracker, localizer)
         ctx = store_context(localizer, reference, cache_dir, k, seed, config_path, calibrate=calibrate,
-                            progress=progress, geometry=geometry, odometry=vo)
+                            progress=progress, geometry=geometry, odometry=vo, localizer_options=options)
     traj = make_tracker(method.tracker, ctx).track(meas)
     raw, cal = None, None
     if method.tracks and calibrate_covariance:

@@ -13,6 +13,9 @@ Sections (``--sections``, any subset, in this order):
   index, the default compact index, and the compact index re-scored exactly from the
   memory-mapped feature cache; error, time and memory.
 * ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
+* ``int8``: the CNN float32 vs statically quantized to int8 (ONNX Runtime): images/s and
+  CPU per image on the same frames, the descriptors' change, and leave-one-video-out
+  accuracy of 1-NN and ``cnn+tracker`` on each precision.
 * ``stages``: each stage's time per frame on the same frames of the query video, in one
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
   default compact index), calibration pairs, tracker, writing. More stages: add a
@@ -62,13 +65,14 @@ from carttrack.protocol import lovo_folds, reference_for
 
 HERE = Path(__file__).resolve().parent
 
-SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "run-all", "first")
+SECTIONS = ("index", "index-tracker", "rescore", "layout", "int8", "stages", "geometry", "run", "run-all", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
           "rescore": "Compact index with exact re-scoring: 1-NN and the 4 m temporal constraint",
           "layout": "CNN thread and batch layout",
+          "int8": "CNN in int8 (static quantization): speed and leave-one-video-out accuracy",
           "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
           "run-all": "End to end, everything on: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
@@ -206,6 +210,122 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 
         out.append(f"| {backend}{what} | {threads} | " + " | ".join(
             f"{np.median(rates[(backend, threads, spin, b)]):.0f}" for b in sizes) + " |")
     out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- int8
+
+def int8_calibration(ds) -> tuple[list[Path], str]:
+    """The int8 model's calibration images: 160 frames evenly spaced over the videos that
+    are never a query of the leave-one-video-out protocol (the unlabelled ones), so no
+    query's frames are in the calibration (images only: labels are never used)."""
+    from carttrack.quantize import calibration_sample
+    vids = [v for v in sorted(ds.videos) if v not in ds.labelled_ids]
+    if not vids:  # every video is labelled: the first one's frames (it is a query of one fold)
+        vids = list(ds.labelled_ids)[:1]
+    paths = calibration_sample([p for v in vids for p in ds.video(v).image_paths])
+    return paths, f"{len(paths)} frames evenly spaced over video{'s' if len(vids) > 1 else ''} {','.join(map(str, vids))}"
+
+
+def _cpu_rate(ex: EfficientNetLite0, batch: np.ndarray, n_images: int) -> tuple[float, float]:
+    """(images/s wall, CPU ms per image) of ``ex.pooled`` on ``batch``."""
+    ex.pooled(batch[:ex.batch_size])  # warm up
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while n < n_images:
+        ex.pooled(batch[n % len(batch):n % len(batch) + ex.batch_size])
+        n += ex.batch_size
+    return n / (time.perf_counter() - t0), 1e3 * (time.process_time() - c0) / n
+
+
+def int8_section(ds, cache: Path, video_id: int, tracker: str, k: int, seed: int, rounds: int = 3,
+                 n_images: int = 256) -> str:
+    """Float32 vs int8 (static quantization, :mod:`carttrack.quantize`): speed on the same
+    frames (interleaved rounds), descriptor change, and leave-one-video-out accuracy of
+    1-NN and of ``cnn+tracker`` (query and calibration pairs on the same precision)."""
+    import carttrack.localizers.registry as registry
+    from carttrack.protocol import evaluate_lovo
+    cal, cal_what = int8_calibration(ds)
+
+    def make(precision, **kw):
+        return EfficientNetLite0(cache_dir=cache, precision=precision,
+                                 calibration=cal if precision == "int8" else None, **kw)
+    v = ds.video(video_id)
+    frames = np.stack([read_image_rgb(p, n) for p, n in zip(v.image_paths[:n_images], v.names[:n_images])])
+    t0 = time.perf_counter()
+    make("int8").session()  # quantized into the cache if needed
+    quant_s = time.perf_counter() - t0
+    layouts = [(p, th, bs) for p in ("float32", "int8") for th in (1, 2) for bs in (1, 8)]
+    exs = {c: make(c[0], threads=c[1], batch_size=c[2]) for c in layouts}
+    rates = {c: [] for c in layouts}
+    for _ in range(rounds):
+        for c, ex in exs.items():
+            rates[c].append(_cpu_rate(ex, frames, n_images))
+    feats = {}
+    for prec in ("float32", "int8"):
+        store = FeatureStore(make(prec), cache)
+        t0, c0 = time.perf_counter(), time.process_time()
+        feats[prec] = {r: np.asarray(store.video_features(ds.video(r))) for r in ds.labelled_ids}
+        log_s = (time.perf_counter() - t0, time.process_time() - c0)
+        if prec == "int8":
+            int8_extract = log_s
+    cos = np.concatenate([(feats["float32"][r] * feats["int8"][r]).sum(1) for r in ds.labelled_ids])
+    nn, per_video = {}, {}
+    for prec in ("float32", "int8"):
+        pe_all = []
+        for video, refs in lovo_folds(ds):
+            index = build_index(refs, [feats[prec][r.video_id] for r in refs], "exact")
+            idx, _ = index.top_k(feats[prec][video.video_id], k)
+            pe = position_error_m(index.pos_m[idx[:, 0]], video.pos_m)
+            pe_all.append(pe)
+            per_video[(prec, video.video_id)] = pe
+        nn[prec] = ErrorStats.from_errors(np.concatenate(pe_all), np.zeros(sum(map(len, pe_all))))
+    base_factory = registry.EfficientNetLite0
+
+    def int8_factory(*a, **kw):
+        if kw.get("precision", "float32") == "float32" and kw.get("backend", "onnx") == "onnx":
+            kw.update(precision="int8", calibration=cal)
+        return base_factory(*a, **kw)
+    trk = {}
+    for prec in ("float32", "int8"):
+        t0 = time.perf_counter()
+        with _patched(registry, "EfficientNetLite0", int8_factory if prec == "int8" else base_factory):
+            trk[prec] = (evaluate_lovo(ds, ["cnn"], [tracker], k, cache, seed, progress=False,
+                                       calibrate_covariance=False), time.perf_counter() - t0)
+    vids = list(ds.labelled_ids)
+    m = f"cnn+{tracker}"
+    out = [f"Calibration of the int8 model: {cal_what} (quantized in {quant_s:.1f} s; cached afterwards). "
+           f"Settings: `{__import__('carttrack.quantize', fromlist=['QUANT']).QUANT}`.\n",
+           f"**Speed** on the first {n_images} frames of video {video_id} (decoded, in memory): `EfficientNetLite0.pooled`, "
+           f"the best of {rounds} interleaved rounds; CPU: this process's CPU time per image (all threads).\n",
+           "| precision | threads | batch | images/s (wall) | CPU ms per image |", "|---|---|---|---|---|"]
+    for c in layouts:
+        w = max(r[0] for r in rates[c])
+        cpu = min(r[1] for r in rates[c])
+        out.append(f"| {c[0]} | {c[1]} | {c[2]} | {w:.0f} | {cpu:.2f} |")
+    out.append(f"\nint8 features of the {len(cos)} frames of videos {','.join(map(str, vids))} (decode + network, "
+               f"pipelined, default layout): {int8_extract[0]:.0f} s wall, {int8_extract[1]:.0f} CPU-s "
+               "(absent from the cache before this run, else ~0).\n")
+    out.append(f"**Descriptors**: cosine between the float32 and int8 descriptor of each frame: min {cos.min():.4f}, "
+               f"mean {cos.mean():.5f}, 1st percentile {np.percentile(cos, 1):.4f} (not within float tolerance: "
+               "int8 features are cached under their own key).\n")
+    out.append(f"**Accuracy**, leave-one-video-out over videos {','.join(map(str, vids))}: 1-NN (exact index, top-1 of "
+               f"top-{k}) and `{m}` (the query's retrieval and the calibration pairs on the same precision; "
+               "covariance calibration off: it does not move positions). Mean position error (m) pooled and per "
+               "video; loss relative to float32 (allowed <= 5 %).\n")
+    out.append("| method | precision | pooled mean (m) | median (m) | loss vs float32 | " +
+               " | ".join(f"video {x}" for x in vids) + " | wall s |")
+    out.append("|---|---|---|---|---|" + "---|" * len(vids) + "---|")
+    for prec in ("float32", "int8"):
+        a = nn[prec]
+        loss = 100 * (a.pos_mean_m / nn["float32"].pos_mean_m - 1)
+        out.append(f"| 1-NN | {prec} | {a.pos_mean_m:.3f} | {a.pos_median_m:.3f} | {loss:+.1f} % | " + " | ".join(
+            f"{per_video[(prec, x)].mean():.3f}" for x in vids) + " | |")
+    for prec in ("float32", "int8"):
+        ev, secs = trk[prec]
+        a = ev.stats(m)
+        loss = 100 * (a.pos_mean_m / trk["float32"][0].stats(m).pos_mean_m - 1)
+        out.append(f"| {m} | {prec} | {a.pos_mean_m:.3f} | {a.pos_median_m:.3f} | {loss:+.1f} % | " + " | ".join(
+            f"{ev.stats(m, x).pos_mean_m:.3f}" for x in vids) + f" | {secs:.0f} |")
     return "\n".join(out) + "\n"
 
 
@@ -604,8 +724,12 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
             (dst_lf.folder() / name).symlink_to(src_lf.folder() / name)
         vo = make_odometry(dest)
     # the calibration pairs (camera, verification, odometry sigmas with geometry), cached in dest,
-    # and the tracker's measurement model fitted on them (cached in dest)
-    make_tracker(tracker, store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo))
+    # the tracker's measurement model fitted on them and the covariance calibration fitted on
+    # the reference runs (each pair tracked with a tracker built from the other pairs), cached in dest
+    from carttrack.uncertainty import fit_covariance_calibration
+    ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo)
+    make_tracker(tracker, ctx)
+    fit_covariance_calibration(tracker, ctx, dest)
 
 
 def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
@@ -705,6 +829,8 @@ def main(argv=None) -> int:
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 128)
+        elif s == "int8":
+            body = int8_section(ds, cache, args.video, args.tracker, args.k, 0, args.rounds)
         elif s == "rescore":
             body = rescore_section(ds, cache, args.k, tuple(int(x) for x in args.rescores.split(",")))
         elif s == "geometry":

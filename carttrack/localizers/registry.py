@@ -16,7 +16,9 @@ Trained localizers are fitted on the reference videos only and cache their model
 under ``cache_dir/models``. Extra keyword options go to the localizer's config (for
 ``svr-*``: keys of :class:`carttrack.localizers.svr.SVRConfig` go to the SVRs, the
 rest to the feature model). Every localizer but ``fisher`` takes ``backend``
-(``onnx`` or ``torch``: how the EfficientNet-Lite0 forward runs); ``cnn`` also takes
+(``onnx`` or ``torch``: how the EfficientNet-Lite0 forward runs) and ``precision``
+(``float32``, or ``int8`` with ``calibration``: image paths, see
+:class:`carttrack.features.EfficientNetLite0`); ``cnn`` also takes
 ``index`` (:class:`carttrack.localizers.retrieval.IndexSpec`).
 """
 from __future__ import annotations
@@ -39,14 +41,18 @@ def make_localizer(name: str, cache_dir: Path | None, k: int = 10, progress: boo
     if name == "fisher":
         from .fisher import FisherLocalizer
         return FisherLocalizer(cache_dir, k=k, name=name, seed=seed, progress=progress, **options)
-    # backend: "onnx" (default) or "torch" for the CNN forward; same descriptors, same cache key
-    store = FeatureStore(EfficientNetLite0(backend=options.pop("backend", "onnx"), cache_dir=cache_dir),
+    # backend: "onnx" (default) or "torch" for the CNN forward; same descriptors, same cache key.
+    # precision "int8" (with calibration: image paths): the quantized model, features under their own key
+    store = FeatureStore(EfficientNetLite0(backend=options.pop("backend", "onnx"), cache_dir=cache_dir,
+                                           precision=options.pop("precision", "float32"),
+                                           calibration=options.pop("calibration", None)),
                          cache_dir, progress)
     if name == "cnn":
         from .retrieval import DEFAULT_INDEX, RetrievalLocalizer
         index = options.pop("index", DEFAULT_INDEX)  # "exact" or a compact IndexSpec name
         if options:
-            raise ValueError(f"localizer cnn takes only the options backend and index (got {', '.join(options)})")
+            raise ValueError("localizer cnn takes only the options backend, precision, calibration and index "
+                             f"(got {', '.join(options)})")
         return RetrievalLocalizer(store, k=k, name="cnn", index=index, seed=seed)
     if name == "triplet":
         from .triplet import TripletLocalizer
