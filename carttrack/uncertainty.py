@@ -46,7 +46,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import chi2
 
 from .angles import angle_diff_rad
 from .measurement import Trajectory
@@ -123,6 +122,29 @@ class FrameNEES:
         return cls(np.concatenate([x.position for x in items]), np.concatenate([x.heading for x in items]))
 
 
+# scipy.stats.chi2.ppf(level, dof) of the levels above, as scipy computes them (the test
+# checks every one bit for bit): importing scipy.stats costs a second of every `run`
+_CHI2_PPF = {
+    (0.1, 1): 0.01579077409343122, (0.2, 1): 0.0641847546673016, (0.3, 1): 0.14847186183254538,
+    (0.4, 1): 0.2749958977284559, (0.5, 1): 0.454936423119572, (0.6, 1): 0.7083263008007934,
+    (0.68, 1): 0.988946481478023, (0.7, 1): 1.0741941708575846, (0.8, 1): 1.642374415149818,
+    (0.9, 1): 2.705543454095404, (0.95, 1): 3.841458820694124, (0.99, 1): 6.6348966010212145,
+    (0.1, 2): 0.21072103131565273, (0.2, 2): 0.4462871026284195, (0.3, 2): 0.7133498878774648,
+    (0.4, 2): 1.0216512475319817, (0.5, 2): 1.386294361119891, (0.6, 2): 1.83258146374831,
+    (0.68, 2): 2.27886856637673, (0.7, 2): 2.407945608651872, (0.8, 2): 3.218875824868201,
+    (0.9, 2): 4.605170185988092, (0.95, 2): 5.991464547107979, (0.99, 2): 9.21034037197618,
+}
+
+
+def chi2_ppf(level: float, dof: int) -> float:
+    """``scipy.stats.chi2.ppf(level, dof)`` (the levels of this module without importing scipy.stats)."""
+    v = _CHI2_PPF.get((float(level), int(dof)))
+    if v is not None:
+        return v
+    from scipy.stats import chi2
+    return float(chi2.ppf(level, dof))
+
+
 def coverage(nees: np.ndarray, level: float, dof: int) -> float:
     """Share of frames whose NEES lies inside the ``level`` region of chi2(``dof``)."""
     if not 0.0 < level < 1.0:
@@ -130,7 +152,7 @@ def coverage(nees: np.ndarray, level: float, dof: int) -> float:
     x = np.asarray(nees, float)
     if len(x) == 0:
         raise ValueError("coverage of no frames")
-    return float(np.mean(x <= chi2.ppf(level, dof)))
+    return float(np.mean(x <= chi2_ppf(level, dof)))
 
 
 @dataclass(frozen=True)
@@ -249,7 +271,7 @@ def _grid_fit(nees_fn, scales, floors, dof: int, levels) -> tuple[float, float, 
     squares), the least inflation among near ties. ``nees_fn(scales, floor)`` gives the
     (len(scales), N) NEES of every frame under every scale with that floor."""
     lv = np.asarray(levels, float)
-    thr = chi2.ppf(lv, dof)
+    thr = np.array([chi2_ppf(a, dof) for a in lv])
     a = np.asarray(scales, float)
     best = None
     for b in floors:
