@@ -685,7 +685,7 @@ def timed_run(args_list: list[str], cache: Path) -> dict:
 
 
 def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False,
-                    tracker: str = "smoother") -> None:
+                    tracker: str = "smoother", precision: str = "float32") -> None:
     """A cache holding only what derives from the reference videos: their features and
     the exported model (copied from ``cache``), the default index's PCA of the
     reference set and of each leave-one-out subset (the calibration pairs' indexes),
@@ -693,11 +693,18 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     (``tracker``'s), all computed here on the references alone. With ``geometry`` also
     the references' local features (linked from ``cache``), the camera calibrated on
     them, the odometry sigmas, and the pairs verified and with their odometry (as
-    ``run`` with everything on uses them). The query video is new to it."""
-    ex = EfficientNetLite0(cache_dir=cache)
-    ex.session()  # export once into the source cache if needed
+    ``run`` with everything on uses them). The query video is new to it. ``precision``
+    ``int8``: all of it for ``run --cnn-precision int8`` (the int8 model calibrated on the
+    reference frames, as ``run`` calibrates it)."""
+    opts = {}
+    if precision != "float32":
+        from carttrack.quantize import calibration_sample
+        opts = {"precision": precision,
+                "calibration": calibration_sample([p for r in reference_for(ds, video_id) for p in r.image_paths])}
+    ex = EfficientNetLite0(cache_dir=cache, **opts)
+    ex.session()  # export (and quantize) once into the source cache if needed
     src = FeatureStore(ex, cache)
-    dst = FeatureStore(EfficientNetLite0(cache_dir=dest), dest)
+    dst = FeatureStore(EfficientNetLite0(cache_dir=dest, **opts), dest)
     from carttrack.cache import hash_files
     for r in reference_for(ds, video_id):
         src.video_features(r)
@@ -727,24 +734,36 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     # the tracker's measurement model fitted on them and the covariance calibration fitted on
     # the reference runs (each pair tracked with a tracker built from the other pairs), cached in dest
     from carttrack.uncertainty import fit_covariance_calibration
-    ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo)
+    ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo, localizer_options=opts)
     make_tracker(tracker, ctx)
     fit_covariance_calibration(tracker, ctx, dest)
 
 
 def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
-                geometry: bool = False) -> str:
+                geometry: bool = False, precisions=("float32",)) -> str:
+    """The section's table: one row per CNN precision (``run --cnn-precision``)."""
+    parts = [_run_row(ds, data, cache, video_id, tracker, first, geometry, p) for p in precisions]
+    what, rows, notes = parts[0][0], [p[1] for p in parts], [p[2] for p in parts]
+    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
+            f"|---|---|---|---|---|\n" + "\n".join(rows) + "\n\nWall time includes the Python start and the imports.\n\n"
+            + "\n".join(f"- `--cnn-precision {p}`: {n}" for p, n in zip(precisions, notes)) + "\n")
+
+
+def _run_row(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool, geometry: bool,
+             precision: str) -> tuple[str, str, str]:
     n = len(ds.video(video_id))
     n_ref = sum(len(r) for r in reference_for(ds, video_id))
     tmp = Path(tempfile.mkdtemp(prefix="carttrack_empty_" if first else "carttrack_refs_"))
     try:
         if not first:
             t0 = time.perf_counter()
-            reference_cache(ds, cache, video_id, tmp, geometry, tracker)
+            reference_cache(ds, cache, video_id, tmp, geometry, tracker, precision)
             prep_s = time.perf_counter() - t0
         args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
         if not geometry:
             args += ["--no-verify", "--no-odometry"]
+        if precision != "float32":
+            args += ["--cnn-precision", precision]
         r = timed_run(args, tmp)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -758,7 +777,8 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     elif geometry:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their CNN and local "
                 "features, the camera and the odometry sigmas calibrated on them, the calibration pairs' "
-                "localizations, verified, and the measurement model fitted on them (prepared in "
+                "localizations, verified, the measurement model and the covariance calibration (reference runs) "
+                "fitted on them (prepared in "
                 f"{prep_s:.0f} s, not counted), the cached ONNX model); everything `run` does by default: "
                 f"the query's CNN features and SIFT, verification of its candidates, visual odometry of the query "
                 f"and of the calibration pairs, tracker `{tracker}`.")
@@ -767,16 +787,15 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     else:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their features, "
                 f"the default index's PCA of the reference set and of its leave-one-out subsets, the calibration "
-                f"pairs' localizations and the measurement model fitted on them, all computed on the references "
+                f"pairs' localizations, the measurement model and the covariance calibration (the reference runs) "
+                f"fitted on them, all computed on the references "
                 f"alone (prepared in {prep_s:.0f} s, not counted)) and the cached ONNX model; tracker `{tracker}`, "
                 "`--no-verify --no-odometry`.")
         fps = n / r["wall_s"]
         target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
-    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
-            f"|---|---|---|---|---|\n"
-            f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
-            f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |\n\n"
-            f"Wall time includes the Python start and the imports. {errs[0] if errs else ''}\n")
+    row = (f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
+           f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |")
+    return what, row, errs[0] if errs else ""
 
 
 # ---------------------------------------------------------------------------- main
@@ -814,6 +833,8 @@ def main(argv=None) -> int:
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
     ap.add_argument("--tracker-variants", default=f"exact,{DEFAULT_INDEX},pca512-f16",
                     help="index variants of index-tracker")
+    ap.add_argument("--precisions", default="float32",
+                    help="CNN precisions of the run, run-all and first sections, one row each (float32,int8)")
     ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
     args = ap.parse_args(argv)
     cache = args.cache or default_cache_dir()
@@ -839,7 +860,7 @@ def main(argv=None) -> int:
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:
             body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"),
-                               geometry=(s == "run-all"))
+                               geometry=(s == "run-all"), precisions=args.precisions.split(","))
         atomic_write_text(ARTIFACTS / f"{s}.md", header(TITLES[s], argv) + body)
         print(header(TITLES[s], argv) + body, flush=True)
     atomic_write_text(args.out, assemble())

@@ -32,6 +32,7 @@ from ..features import IMAGE_SIZE_WH, images_key, npz_member_memmap
 log = logging.getLogger(__name__)
 
 DESCRIPTOR_DIM = 128
+EXTRACT_THREADS = 2  # threads of SiftExtractor.extract (images side by side; same output as one)
 
 
 @dataclass(frozen=True)
@@ -120,15 +121,37 @@ class SiftExtractor:
             img = cv2.resize(img, self.size_wh, interpolation=cv2.INTER_AREA)
         return img
 
-    def extract(self, image_paths: Sequence[Path], names: Sequence[str], progress: bool = False) -> LocalFeatureSet:
+    def extract(self, image_paths: Sequence[Path], names: Sequence[str], progress: bool = False,
+                threads: int | None = None) -> LocalFeatureSet:
+        """The features of every image, in order. ``threads`` (default
+        :data:`EXTRACT_THREADS`, at most the CPUs) decode and detect images side by side
+        (OpenCV releases the GIL), each thread with its own detector: the same features
+        as one thread, image by image (test)."""
+        import os
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
         from tqdm.auto import tqdm
+        n_threads = max(1, min(int(threads or EXTRACT_THREADS), os.cpu_count() or 1))
+        local = threading.local()
+
+        def one(item):
+            ex = getattr(local, "ex", None)
+            if ex is None:
+                ex = local.ex = self if threading.current_thread() is threading.main_thread() else \
+                    SiftExtractor(self.cfg, self.size_wh)
+            return ex.detect(ex.read_grey(*item))
+
+        items = list(zip(image_paths, names))
         pts, descs, offs = [], [], [0]
-        for p, n in tqdm(list(zip(image_paths, names)), desc="local features", unit="img", disable=not progress,
-                         leave=False):
-            k, d = self.detect(self.read_grey(p, n))
-            pts.append(k)
-            descs.append(d)
-            offs.append(offs[-1] + len(k))
+        with ThreadPoolExecutor(n_threads) as pool, tqdm(total=len(items), desc="local features", unit="img",
+                                                         disable=not progress, leave=False) as bar:
+            results = map(one, items) if n_threads == 1 else pool.map(one, items)  # in order
+            for k, d in results:
+                pts.append(k)
+                descs.append(d)
+                offs.append(offs[-1] + len(k))
+                bar.update(1)
         return LocalFeatureSet(tuple(names), np.asarray(offs, np.int64),
                                np.concatenate(pts) if pts else np.zeros((0, 2), np.float32),
                                np.concatenate(descs) if descs else np.zeros((0, DESCRIPTOR_DIM), np.uint8))
