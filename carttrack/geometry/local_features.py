@@ -17,6 +17,7 @@ uint8; content-keyed by every image's name and bytes, written atomically, reused
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
@@ -85,6 +86,72 @@ class LocalFeatureSets:
     @property
     def nbytes(self) -> int:
         return sum(s.nbytes for s in self.sets)
+
+
+class FileRows:
+    """A read-only 2-D array kept in its file (an uncompressed ``.npz`` member), read
+    with ``os.pread`` on demand: ``rows[a:b]`` (and ``rows[i]``) return fresh in-memory
+    copies, so a process holds only the rows in use. Unlike a memory map, the pages read
+    stay page cache (shared, reclaimable) and never count in this process's resident
+    memory. ``np.asarray(rows)`` reads the whole array."""
+
+    def __init__(self, path: Path, offset: int, shape: tuple[int, int], dtype):
+        self.path = Path(path)
+        self.offset = int(offset)
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = np.dtype(dtype)
+        self.ndim = len(self.shape)
+        self._row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        self._fd = os.open(self.path, os.O_RDONLY)
+
+    def __del__(self):
+        fd = getattr(self, "_fd", None)
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        return 0  # nothing held in process memory
+
+    def _read(self, a: int, b: int) -> np.ndarray:
+        n = max(0, b - a)
+        want = n * self._row_bytes
+        buf = os.pread(self._fd, want, self.offset + a * self._row_bytes) if want else b""
+        if len(buf) != want:
+            raise OSError(f"{self.path}: short read ({len(buf)} of {want} bytes)")
+        return np.frombuffer(bytearray(buf), self.dtype).reshape((n,) + self.shape[1:])
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            a, b, step = key.indices(self.shape[0])
+            if step == 1:
+                return self._read(a, b)
+            return self._read(0, self.shape[0])[key]
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + (self.shape[0] if key < 0 else 0)
+            if not 0 <= i < self.shape[0]:
+                raise IndexError(key)
+            return self._read(i, i + 1)[0]
+        return self._read(0, self.shape[0])[key]
+
+    def __array__(self, dtype=None, copy=None):
+        a = self._read(0, self.shape[0])
+        return a if dtype is None else a.astype(dtype)
+
+
+def npz_member_rows(path: Path, key: str) -> FileRows:
+    """:class:`FileRows` of array ``key`` of an uncompressed ``.npz`` (see :func:`npz_member_memmap`)."""
+    m = npz_member_memmap(path, key)
+    try:
+        return FileRows(path, m.offset, m.shape, m.dtype)
+    finally:
+        del m
 
 
 class SiftExtractor:
@@ -202,13 +269,15 @@ class LocalFeatureStore:
 
     @staticmethod
     def _mapped(path: Path, fs: LocalFeatureSet) -> LocalFeatureSet:
-        """``fs`` with its keypoints and descriptors memory-mapped read-only from its
-        (checked or just written) cache entry: the pages are read on access and stay
-        reclaimable page cache instead of process memory. ``fs`` itself when the entry
-        cannot be mapped or does not hold the same arrays."""
+        """``fs`` with its keypoints and descriptors read from its (checked or just
+        written) cache entry on demand (:class:`FileRows`: each image's rows copied out
+        when asked for, the file's pages left to the page cache: neither held nor
+        counted in this process's memory, unlike a memory map, whose touched pages stay
+        resident). ``fs`` itself when the entry cannot be read so or does not hold the
+        same arrays."""
         try:
-            kp = npz_member_memmap(path, "keypoints_px")
-            desc = npz_member_memmap(path, "descriptors")
+            kp = npz_member_rows(path, "keypoints_px")
+            desc = npz_member_rows(path, "descriptors")
         except (OSError, ValueError, KeyError):
             return fs
         same = all(m.shape == a.shape and m.dtype == a.dtype and (len(a) == 0 or (np.array_equal(m[:1], a[:1]) and
