@@ -76,6 +76,7 @@ TITLES = {"index": "Compact reference index", "index-tracker": "Compact referenc
           "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
           "run-all": "End to end, everything on: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
+KEEP_TRAJECTORIES: Path | None = None  # --keep-trajectories DIR
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
 
 
@@ -765,6 +766,10 @@ def _run_row(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bo
         if precision != "float32":
             args += ["--cnn-precision", precision]
         r = timed_run(args, tmp)
+        if KEEP_TRAJECTORIES is not None:  # --keep-trajectories: for a diff against another checkout
+            KEEP_TRAJECTORIES.mkdir(parents=True, exist_ok=True)
+            name = f"{'first' if first else 'run-all' if geometry else 'run'}-{precision}.csv"
+            shutil.copy2(tmp / "t.csv", KEEP_TRAJECTORIES / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     errs = [ln for ln in r["stdout"].splitlines() if ln.startswith("errors:")]
@@ -836,7 +841,11 @@ def main(argv=None) -> int:
     ap.add_argument("--precisions", default="float32",
                     help="CNN precisions of the run, run-all and first sections, one row each (float32,int8)")
     ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
+    ap.add_argument("--keep-trajectories", type=Path, default=None,
+                    help="copy the trajectory CSV of every run/run-all/first row here (SECTION-PRECISION.csv)")
     args = ap.parse_args(argv)
+    global KEEP_TRAJECTORIES
+    KEEP_TRAJECTORIES = args.keep_trajectories
     cache = args.cache or default_cache_dir()
     if args.data is None:
         ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")

@@ -379,3 +379,23 @@ def test_matching_runs_on_one_blas_thread_with_identical_results(monkeypatch):
         assert np.array_equal(getattr(limited, f), getattr(free, f)), f
     assert (cam_limited.focal_px, cam_limited.yaw_sign, cam_limited.lateral_sign) == \
         (cam_free.focal_px, cam_free.yaw_sign, cam_free.lateral_sign)
+
+
+def test_threaded_verification_equals_one_thread(monkeypatch):
+    import carttrack.geometry.verification as ver_mod
+    """Frames verified side by side (VERIFY_THREADS) give the table one thread gives."""
+    cam = PinholeCamera(focal_px=TRUE_F)
+    pts, desc = world_points()
+    ref, rfs = synthetic_video(0, cam, pts, desc, n=50)
+    q, qfs = synthetic_video(2, cam, pts, desc, n=20, seed=5)
+    meas = _retrieval_measurements(q, ref, ref.pos_m, ref.heading_rad)
+    tabs = {}
+    for n in (1, 2):
+        monkeypatch.setattr(ver_mod, "VERIFY_THREADS", n)
+        v = Verifier(VerifySection(), cam)
+        tabs[n] = v.pair_table(meas, qfs, rfs)
+        assert v.timing["frames"] == len(meas) and v.timing["pairs"] > 0
+        assert len(v._memo) == int(v.timing["pairs"])
+    assert (tabs[1].status == ver_mod.OK).any()
+    for f in PairTable.FIELDS:
+        assert np.array_equal(getattr(tabs[1], f), getattr(tabs[2], f)), f

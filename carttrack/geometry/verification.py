@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 RANSAC_METHODS = {"usac_fast": cv2.USAC_FAST, "usac_default": cv2.USAC_DEFAULT, "usac_magsac": cv2.USAC_MAGSAC,
                   "ransac": cv2.RANSAC}
+VERIFY_THREADS = 2  # frames verified side by side by Verifier._fill (same results as one thread)
 # pair status codes
 OK, FEW_MATCHES, RANSAC_FAILED, STATIC, NO_PARALLAX, YAW_TOO_LARGE = range(6)
 
@@ -319,53 +320,79 @@ class Verifier:
 
     def _fill(self, tab: PairTable, meas: Measurements, query: LocalFeatureSet,
               refs: LocalFeatureSet | LocalFeatureSets, cand: np.ndarray, k: int) -> None:
-        """The pair results of every frame's first ``k`` candidates into ``tab``."""
+        """The pair results of every frame's first ``k`` candidates into ``tab``. Frames
+        are independent (a frame's pairs are its own; USAC is seeded per call), so
+        :data:`VERIFY_THREADS` threads verify frames side by side (OpenCV and BLAS release
+        the GIL); results are taken in frame order: the same table as one thread (test)."""
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+        n_threads = max(1, min(VERIFY_THREADS, os.cpu_count() or 1))
+        frames = range(len(meas))
+        def frame(i):
+            return self._frame(meas, query, refs, cand, k, i)
+        # each worker on one BLAS thread too (the caller's limit, set again in the thread)
+        with ThreadPoolExecutor(n_threads, initializer=one_blas_thread) as pool:
+            results = map(frame, frames) if n_threads == 1 else pool.map(frame, frames)  # in frame order
+            for i, (row, timing) in zip(frames, results):
+                for j, g, new in row:
+                    if new:
+                        self._memo[(meas.names[i], cand[i, j])] = g
+                    tab.set(i, j, g)
+                for a, b in timing.items():
+                    self.timing[a] += b
+                self.timing["frames"] += 1
+
+    def _frame(self, meas: Measurements, query: LocalFeatureSet, refs, cand: np.ndarray, k: int, i: int):
+        """Frame ``i``'s pair results ``[(j, PairGeometry, computed here)]`` and its timing."""
         cfg = self.cfg
-        for i in range(len(meas)):
-            kq, dq_raw = query.get(i)
-            dq = root_sift(dq_raw) if len(kq) else None
-            todo = [j for j in range(k) if meas.valid[i, j] and (meas.names[i], cand[i, j]) not in self._memo]
-            sims = {}
-            if todo and dq is not None and cfg.matcher == "matmul" and len(kq) >= cfg.min_matches:
-                t0 = time.perf_counter()
-                feats = [refs.get(int(meas.ref_index[i, j])) for j in todo]
-                dr = [root_sift(d) for _, d in feats]
-                big = dq @ np.concatenate(dr).T if sum(len(d) for d in dr) else np.zeros((len(dq), 0), np.float32)
-                off = np.cumsum([0] + [len(d) for d in dr])
-                sims = {j: (feats[n][0], big[:, off[n]:off[n + 1]]) for n, j in enumerate(todo)}
-                self.timing["match_s"] += time.perf_counter() - t0
-            n_ver = 0
-            for j in range(k):
-                if not meas.valid[i, j]:
+        timing = defaultdict(float)
+        row = []
+        kq, dq_raw = query.get(i)
+        dq = root_sift(dq_raw) if len(kq) else None
+        todo = [j for j in range(k) if meas.valid[i, j] and (meas.names[i], cand[i, j]) not in self._memo]
+        sims = {}
+        if todo and dq is not None and cfg.matcher == "matmul" and len(kq) >= cfg.min_matches:
+            t0 = time.perf_counter()
+            feats = [refs.get(int(meas.ref_index[i, j])) for j in todo]
+            dr = [root_sift(d) for _, d in feats]
+            big = dq @ np.concatenate(dr).T if sum(len(d) for d in dr) else np.zeros((len(dq), 0), np.float32)
+            off = np.cumsum([0] + [len(d) for d in dr])
+            sims = {j: (feats[n][0], big[:, off[n]:off[n + 1]]) for n, j in enumerate(todo)}
+            timing["match_s"] += time.perf_counter() - t0
+        n_ver = 0
+        for j in range(k):
+            if not meas.valid[i, j]:
+                continue
+            mk = (meas.names[i], cand[i, j])
+            g = self._memo.get(mk)
+            new = g is None
+            if g is None:
+                if cfg.stop_after_verified and n_ver >= cfg.stop_after_verified:
                     continue
-                mk = (meas.names[i], cand[i, j])
-                g = self._memo.get(mk)
-                if g is None:
-                    if cfg.stop_after_verified and n_ver >= cfg.stop_after_verified:
-                        continue
+                if j in sims:
+                    kr = sims[j][0]
+                    t0 = time.perf_counter()
+                    iq, ir = ratio_matches(sims[j][1], cfg.ratio)
+                    t1 = time.perf_counter()
+                    g = two_view(kr[ir], kq[iq], self.camera, cfg) if len(kr) >= cfg.min_matches else \
+                        PairGeometry.failed(0, FEW_MATCHES)
+                    timing["match_s"] += t1 - t0
+                    timing["geometry_s"] += time.perf_counter() - t1
+                else:
                     kr, dr_raw = refs.get(int(meas.ref_index[i, j]))
-                    if j in sims:
-                        t0 = time.perf_counter()
-                        iq, ir = ratio_matches(sims[j][1], cfg.ratio)
-                        t1 = time.perf_counter()
-                        g = two_view(kr[ir], kq[iq], self.camera, cfg) if len(kr) >= cfg.min_matches else \
-                            PairGeometry.failed(0, FEW_MATCHES)
-                        self.timing["match_s"] += t1 - t0
-                        self.timing["geometry_s"] += time.perf_counter() - t1
-                    elif len(kq) < cfg.min_matches or len(kr) < cfg.min_matches:
+                    if len(kq) < cfg.min_matches or len(kr) < cfg.min_matches:
                         g = PairGeometry.failed(0, FEW_MATCHES)
                     else:
                         t0 = time.perf_counter()
                         iq, ir = match_pair(dq_raw, dr_raw, cfg)
                         t1 = time.perf_counter()
                         g = two_view(kr[ir], kq[iq], self.camera, cfg)
-                        self.timing["match_s"] += t1 - t0
-                        self.timing["geometry_s"] += time.perf_counter() - t1
-                    self.timing["pairs"] += 1
-                    self._memo[mk] = g
-                tab.set(i, j, g)
-                n_ver += bool(verified_mask(g, cfg))
-            self.timing["frames"] += 1
+                        timing["match_s"] += t1 - t0
+                        timing["geometry_s"] += time.perf_counter() - t1
+                timing["pairs"] += 1
+            row.append((j, g, new))
+            n_ver += bool(verified_mask(g, cfg))
+        return row, timing
 
     def verify(self, meas: Measurements, query: LocalFeatureSet,
                refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
