@@ -310,7 +310,7 @@ def int8_section(ds, cache: Path, video_id: int, tracker: str, k: int, seed: int
                f"mean {cos.mean():.5f}, 1st percentile {np.percentile(cos, 1):.4f} (not within float tolerance: "
                "int8 features are cached under their own key).\n")
     out.append(f"**Accuracy**, leave-one-video-out over videos {','.join(map(str, vids))}: 1-NN (exact index, top-1 of "
-               f"top-{k}) and `{m}` (the query's retrieval and the calibration pairs on the same precision; "
+               f"top-{k}) and `{m}` (the query's retrieval and the calibration pairs on the same precision, `evaluate`'s defaults: geometric verification and visual odometry on; "
                "covariance calibration off: it does not move positions). Mean position error (m) pooled and per "
                "video; loss relative to float32 (allowed <= 5 %).\n")
     out.append("| method | precision | pooled mean (m) | median (m) | loss vs float32 | " +
