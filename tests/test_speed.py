@@ -136,10 +136,12 @@ def test_npz_member_memmap_and_mapped_store_features(tmp_path, tiny_dataset):
     np.testing.assert_allclose(mem.localize(ds.video(0)).score, exact.score, atol=1e-6)
 
 
-def test_local_features_are_memory_mapped_from_their_cache_entry(tmp_path):
+def test_local_features_are_read_by_rows_from_their_cache_entry(tmp_path):
+    """Cached local features are read from their entry on demand (FileRows: os.pread,
+    not a memory map, whose touched pages would count in the process's memory)."""
     import cv2
 
-    from carttrack.geometry.local_features import LocalFeatureStore
+    from carttrack.geometry.local_features import FileRows, LocalFeatureStore
     rng = np.random.default_rng(0)
     paths = []
     for i in range(3):
@@ -148,11 +150,11 @@ def test_local_features_are_memory_mapped_from_their_cache_entry(tmp_path):
         paths.append(p)
     names = [p.name for p in paths]
     fresh = LocalFeatureStore(cache_dir=None).features(paths, names)
-    assert not isinstance(fresh.descriptors, np.memmap)
+    assert isinstance(fresh.descriptors, np.ndarray)
     written = LocalFeatureStore(cache_dir=tmp_path / "c").features(paths, names)  # computed, written, mapped
     again = LocalFeatureStore(cache_dir=tmp_path / "c").features(paths, names)    # loaded, checked, mapped
     for fs in (written, again):
-        assert isinstance(fs.descriptors, np.memmap) and isinstance(fs.keypoints_px, np.memmap)
+        assert isinstance(fs.descriptors, FileRows) and isinstance(fs.keypoints_px, FileRows)
         np.testing.assert_array_equal(fs.descriptors, fresh.descriptors)
         np.testing.assert_array_equal(fs.keypoints_px, fresh.keypoints_px)
         np.testing.assert_array_equal(fs.offsets, fresh.offsets)
