@@ -13,6 +13,9 @@ Sections (``--sections``, any subset, in this order):
   index, the default compact index, and the compact index re-scored exactly from the
   memory-mapped feature cache; error, time and memory.
 * ``layout``: ONNX Runtime images/s for each (threads, batch size), and PyTorch's.
+* ``int8``: the CNN float32 vs statically quantized to int8 (ONNX Runtime): images/s and
+  CPU per image on the same frames, the descriptors' change, and leave-one-video-out
+  accuracy of 1-NN and ``cnn+tracker`` on each precision.
 * ``stages``: each stage's time per frame on the same frames of the query video, in one
   process: decode, CNN (PyTorch and ONNX Runtime side by side), retrieval (exact vs the
   default compact index), calibration pairs, tracker, writing. More stages: add a
@@ -62,16 +65,18 @@ from carttrack.protocol import lovo_folds, reference_for
 
 HERE = Path(__file__).resolve().parent
 
-SECTIONS = ("index", "index-tracker", "rescore", "layout", "stages", "geometry", "run", "run-all", "first")
+SECTIONS = ("index", "index-tracker", "rescore", "layout", "int8", "stages", "geometry", "run", "run-all", "first")
 ARTIFACTS = HERE / "speed_artifacts"
 INDEX_VARIANTS = ("exact", "f16", "pca128-f16", "pca256-f16", "pca384-f16", "pca512-f16", "pq64", "sq4", "sq6",
                   "sq8", "pca512-sq8", "pca768-sq8")
 TITLES = {"index": "Compact reference index", "index-tracker": "Compact reference index under the tracker",
           "rescore": "Compact index with exact re-scoring: 1-NN and the 4 m temporal constraint",
           "layout": "CNN thread and batch layout",
+          "int8": "CNN in int8 (static quantization): speed and leave-one-video-out accuracy",
           "stages": "Time per stage", "geometry": "Geometry: local features, verification, odometry", "run": "End to end: a new video against cached references",
           "run-all": "End to end, everything on: a new video against cached references",
           "first": "End to end: first run from an empty cache"}
+KEEP_TRAJECTORIES: Path | None = None  # --keep-trajectories DIR
 FRAMES_PER_STORE = 13000  # the issue's size budget: <= 16 MB per 13,000 reference frames
 
 
@@ -206,6 +211,122 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 
         out.append(f"| {backend}{what} | {threads} | " + " | ".join(
             f"{np.median(rates[(backend, threads, spin, b)]):.0f}" for b in sizes) + " |")
     out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
+    return "\n".join(out) + "\n"
+
+
+# ---------------------------------------------------------------------------- int8
+
+def int8_calibration(ds) -> tuple[list[Path], str]:
+    """The int8 model's calibration images: 160 frames evenly spaced over the videos that
+    are never a query of the leave-one-video-out protocol (the unlabelled ones), so no
+    query's frames are in the calibration (images only: labels are never used)."""
+    from carttrack.quantize import calibration_sample
+    vids = [v for v in sorted(ds.videos) if v not in ds.labelled_ids]
+    if not vids:  # every video is labelled: the first one's frames (it is a query of one fold)
+        vids = list(ds.labelled_ids)[:1]
+    paths = calibration_sample([p for v in vids for p in ds.video(v).image_paths])
+    return paths, f"{len(paths)} frames evenly spaced over video{'s' if len(vids) > 1 else ''} {','.join(map(str, vids))}"
+
+
+def _cpu_rate(ex: EfficientNetLite0, batch: np.ndarray, n_images: int) -> tuple[float, float]:
+    """(images/s wall, CPU ms per image) of ``ex.pooled`` on ``batch``."""
+    ex.pooled(batch[:ex.batch_size])  # warm up
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while n < n_images:
+        ex.pooled(batch[n % len(batch):n % len(batch) + ex.batch_size])
+        n += ex.batch_size
+    return n / (time.perf_counter() - t0), 1e3 * (time.process_time() - c0) / n
+
+
+def int8_section(ds, cache: Path, video_id: int, tracker: str, k: int, seed: int, rounds: int = 3,
+                 n_images: int = 256) -> str:
+    """Float32 vs int8 (static quantization, :mod:`carttrack.quantize`): speed on the same
+    frames (interleaved rounds), descriptor change, and leave-one-video-out accuracy of
+    1-NN and of ``cnn+tracker`` (query and calibration pairs on the same precision)."""
+    import carttrack.localizers.registry as registry
+    from carttrack.protocol import evaluate_lovo
+    cal, cal_what = int8_calibration(ds)
+
+    def make(precision, **kw):
+        return EfficientNetLite0(cache_dir=cache, precision=precision,
+                                 calibration=cal if precision == "int8" else None, **kw)
+    v = ds.video(video_id)
+    frames = np.stack([read_image_rgb(p, n) for p, n in zip(v.image_paths[:n_images], v.names[:n_images])])
+    t0 = time.perf_counter()
+    make("int8").session()  # quantized into the cache if needed
+    quant_s = time.perf_counter() - t0
+    layouts = [(p, th, bs) for p in ("float32", "int8") for th in (1, 2) for bs in (1, 8)]
+    exs = {c: make(c[0], threads=c[1], batch_size=c[2]) for c in layouts}
+    rates = {c: [] for c in layouts}
+    for _ in range(rounds):
+        for c, ex in exs.items():
+            rates[c].append(_cpu_rate(ex, frames, n_images))
+    feats = {}
+    for prec in ("float32", "int8"):
+        store = FeatureStore(make(prec), cache)
+        t0, c0 = time.perf_counter(), time.process_time()
+        feats[prec] = {r: np.asarray(store.video_features(ds.video(r))) for r in ds.labelled_ids}
+        log_s = (time.perf_counter() - t0, time.process_time() - c0)
+        if prec == "int8":
+            int8_extract = log_s
+    cos = np.concatenate([(feats["float32"][r] * feats["int8"][r]).sum(1) for r in ds.labelled_ids])
+    nn, per_video = {}, {}
+    for prec in ("float32", "int8"):
+        pe_all = []
+        for video, refs in lovo_folds(ds):
+            index = build_index(refs, [feats[prec][r.video_id] for r in refs], "exact")
+            idx, _ = index.top_k(feats[prec][video.video_id], k)
+            pe = position_error_m(index.pos_m[idx[:, 0]], video.pos_m)
+            pe_all.append(pe)
+            per_video[(prec, video.video_id)] = pe
+        nn[prec] = ErrorStats.from_errors(np.concatenate(pe_all), np.zeros(sum(map(len, pe_all))))
+    base_factory = registry.EfficientNetLite0
+
+    def int8_factory(*a, **kw):
+        if kw.get("precision", "float32") == "float32" and kw.get("backend", "onnx") == "onnx":
+            kw.update(precision="int8", calibration=cal)
+        return base_factory(*a, **kw)
+    trk = {}
+    for prec in ("float32", "int8"):
+        t0 = time.perf_counter()
+        with _patched(registry, "EfficientNetLite0", int8_factory if prec == "int8" else base_factory):
+            trk[prec] = (evaluate_lovo(ds, ["cnn"], [tracker], k, cache, seed, progress=False,
+                                       calibrate_covariance=False), time.perf_counter() - t0)
+    vids = list(ds.labelled_ids)
+    m = f"cnn+{tracker}"
+    out = [f"Calibration of the int8 model: {cal_what} (quantized in {quant_s:.1f} s; cached afterwards). "
+           f"Settings: `{__import__('carttrack.quantize', fromlist=['QUANT']).QUANT}`.\n",
+           f"**Speed** on the first {n_images} frames of video {video_id} (decoded, in memory): `EfficientNetLite0.pooled`, "
+           f"the best of {rounds} interleaved rounds; CPU: this process's CPU time per image (all threads).\n",
+           "| precision | threads | batch | images/s (wall) | CPU ms per image |", "|---|---|---|---|---|"]
+    for c in layouts:
+        w = max(r[0] for r in rates[c])
+        cpu = min(r[1] for r in rates[c])
+        out.append(f"| {c[0]} | {c[1]} | {c[2]} | {w:.0f} | {cpu:.2f} |")
+    out.append(f"\nint8 features of the {len(cos)} frames of videos {','.join(map(str, vids))} (decode + network, "
+               f"pipelined, default layout): {int8_extract[0]:.0f} s wall, {int8_extract[1]:.0f} CPU-s "
+               "(absent from the cache before this run, else ~0).\n")
+    out.append(f"**Descriptors**: cosine between the float32 and int8 descriptor of each frame: min {cos.min():.4f}, "
+               f"mean {cos.mean():.5f}, 1st percentile {np.percentile(cos, 1):.4f} (not within float tolerance: "
+               "int8 features are cached under their own key).\n")
+    out.append(f"**Accuracy**, leave-one-video-out over videos {','.join(map(str, vids))}: 1-NN (exact index, top-1 of "
+               f"top-{k}) and `{m}` (the query's retrieval and the calibration pairs on the same precision, `evaluate`'s defaults: geometric verification and visual odometry on; "
+               "covariance calibration off: it does not move positions). Mean position error (m) pooled and per "
+               "video; loss relative to float32 (allowed <= 5 %).\n")
+    out.append("| method | precision | pooled mean (m) | median (m) | loss vs float32 | " +
+               " | ".join(f"video {x}" for x in vids) + " | wall s |")
+    out.append("|---|---|---|---|---|" + "---|" * len(vids) + "---|")
+    for prec in ("float32", "int8"):
+        a = nn[prec]
+        loss = 100 * (a.pos_mean_m / nn["float32"].pos_mean_m - 1)
+        out.append(f"| 1-NN | {prec} | {a.pos_mean_m:.3f} | {a.pos_median_m:.3f} | {loss:+.1f} % | " + " | ".join(
+            f"{per_video[(prec, x)].mean():.3f}" for x in vids) + " | |")
+    for prec in ("float32", "int8"):
+        ev, secs = trk[prec]
+        a = ev.stats(m)
+        loss = 100 * (a.pos_mean_m / trk["float32"][0].stats(m).pos_mean_m - 1)
+        out.append(f"| {m} | {prec} | {a.pos_mean_m:.3f} | {a.pos_median_m:.3f} | {loss:+.1f} % | " + " | ".join(
+            f"{ev.stats(m, x).pos_mean_m:.3f}" for x in vids) + f" | {secs:.0f} |")
     return "\n".join(out) + "\n"
 
 
@@ -565,7 +686,7 @@ def timed_run(args_list: list[str], cache: Path) -> dict:
 
 
 def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool = False,
-                    tracker: str = "smoother") -> None:
+                    tracker: str = "smoother", precision: str = "float32") -> None:
     """A cache holding only what derives from the reference videos: their features and
     the exported model (copied from ``cache``), the default index's PCA of the
     reference set and of each leave-one-out subset (the calibration pairs' indexes),
@@ -573,11 +694,18 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     (``tracker``'s), all computed here on the references alone. With ``geometry`` also
     the references' local features (linked from ``cache``), the camera calibrated on
     them, the odometry sigmas, and the pairs verified and with their odometry (as
-    ``run`` with everything on uses them). The query video is new to it."""
-    ex = EfficientNetLite0(cache_dir=cache)
-    ex.session()  # export once into the source cache if needed
+    ``run`` with everything on uses them). The query video is new to it. ``precision``
+    ``int8``: all of it for ``run --cnn-precision int8`` (the int8 model calibrated on the
+    reference frames, as ``run`` calibrates it)."""
+    opts = {}
+    if precision != "float32":
+        from carttrack.quantize import calibration_sample
+        opts = {"precision": precision,
+                "calibration": calibration_sample([p for r in reference_for(ds, video_id) for p in r.image_paths])}
+    ex = EfficientNetLite0(cache_dir=cache, **opts)
+    ex.session()  # export (and quantize) once into the source cache if needed
     src = FeatureStore(ex, cache)
-    dst = FeatureStore(EfficientNetLite0(cache_dir=dest), dest)
+    dst = FeatureStore(EfficientNetLite0(cache_dir=dest, **opts), dest)
     from carttrack.cache import hash_files
     for r in reference_for(ds, video_id):
         src.video_features(r)
@@ -604,24 +732,44 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
             (dst_lf.folder() / name).symlink_to(src_lf.folder() / name)
         vo = make_odometry(dest)
     # the calibration pairs (camera, verification, odometry sigmas with geometry), cached in dest,
-    # and the tracker's measurement model fitted on them (cached in dest)
-    make_tracker(tracker, store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo))
+    # the tracker's measurement model fitted on them and the covariance calibration fitted on
+    # the reference runs (each pair tracked with a tracker built from the other pairs), cached in dest
+    from carttrack.uncertainty import fit_covariance_calibration
+    ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo, localizer_options=opts)
+    make_tracker(tracker, ctx)
+    fit_covariance_calibration(tracker, ctx, dest)
 
 
 def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,
-                geometry: bool = False) -> str:
+                geometry: bool = False, precisions=("float32",)) -> str:
+    """The section's table: one row per CNN precision (``run --cnn-precision``)."""
+    parts = [_run_row(ds, data, cache, video_id, tracker, first, geometry, p) for p in precisions]
+    what, rows, notes = parts[0][0], [p[1] for p in parts], [p[2] for p in parts]
+    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
+            f"|---|---|---|---|---|\n" + "\n".join(rows) + "\n\nWall time includes the Python start and the imports.\n\n"
+            + "\n".join(f"- `--cnn-precision {p}`: {n}" for p, n in zip(precisions, notes)) + "\n")
+
+
+def _run_row(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool, geometry: bool,
+             precision: str) -> tuple[str, str, str]:
     n = len(ds.video(video_id))
     n_ref = sum(len(r) for r in reference_for(ds, video_id))
     tmp = Path(tempfile.mkdtemp(prefix="carttrack_empty_" if first else "carttrack_refs_"))
     try:
         if not first:
             t0 = time.perf_counter()
-            reference_cache(ds, cache, video_id, tmp, geometry, tracker)
+            reference_cache(ds, cache, video_id, tmp, geometry, tracker, precision)
             prep_s = time.perf_counter() - t0
         args = [str(video_id), "--data", str(data), "--tracker", tracker, "--out", str(tmp / "t.csv"), "--no-plot"]
         if not geometry:
             args += ["--no-verify", "--no-odometry"]
+        if precision != "float32":
+            args += ["--cnn-precision", precision]
         r = timed_run(args, tmp)
+        if KEEP_TRAJECTORIES is not None:  # --keep-trajectories: for a diff against another checkout
+            KEEP_TRAJECTORIES.mkdir(parents=True, exist_ok=True)
+            name = f"{'first' if first else 'run-all' if geometry else 'run'}-{precision}.csv"
+            shutil.copy2(tmp / "t.csv", KEEP_TRAJECTORIES / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     errs = [ln for ln in r["stdout"].splitlines() if ln.startswith("errors:")]
@@ -634,7 +782,8 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     elif geometry:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their CNN and local "
                 "features, the camera and the odometry sigmas calibrated on them, the calibration pairs' "
-                "localizations, verified, and the measurement model fitted on them (prepared in "
+                "localizations, verified, the measurement model and the covariance calibration (reference runs) "
+                "fitted on them (prepared in "
                 f"{prep_s:.0f} s, not counted), the cached ONNX model); everything `run` does by default: "
                 f"the query's CNN features and SIFT, verification of its candidates, visual odometry of the query "
                 f"and of the calibration pairs, tracker `{tracker}`.")
@@ -643,16 +792,15 @@ def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first:
     else:
         what = (f"New video {video_id} ({n} frames) against cached references ({n_ref} frames: their features, "
                 f"the default index's PCA of the reference set and of its leave-one-out subsets, the calibration "
-                f"pairs' localizations and the measurement model fitted on them, all computed on the references "
+                f"pairs' localizations, the measurement model and the covariance calibration (the reference runs) "
+                f"fitted on them, all computed on the references "
                 f"alone (prepared in {prep_s:.0f} s, not counted)) and the cached ONNX model; tracker `{tracker}`, "
                 "`--no-verify --no-odometry`.")
         fps = n / r["wall_s"]
         target = f"{fps:.0f} frames/s (target >= 150: {'ok' if fps >= 150 else 'MISSED'})"
-    return (f"{what}\n\n| command | wall s | CPU s (user + system) | result | peak memory (max RSS) |\n"
-            f"|---|---|---|---|---|\n"
-            f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
-            f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |\n\n"
-            f"Wall time includes the Python start and the imports. {errs[0] if errs else ''}\n")
+    row = (f"| `{cmd}` | {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {target} | {r['peak_mb']:.0f} MB (target <= 1 GB: "
+           f"{'ok' if r['peak_mb'] <= 1024 else 'MISSED'}) |")
+    return what, row, errs[0] if errs else ""
 
 
 # ---------------------------------------------------------------------------- main
@@ -690,8 +838,14 @@ def main(argv=None) -> int:
     ap.add_argument("--index-variants", default=",".join(INDEX_VARIANTS))
     ap.add_argument("--tracker-variants", default=f"exact,{DEFAULT_INDEX},pca512-f16",
                     help="index variants of index-tracker")
+    ap.add_argument("--precisions", default="float32",
+                    help="CNN precisions of the run, run-all and first sections, one row each (float32,int8)")
     ap.add_argument("--out", type=Path, default=HERE / "results_speed.md")
+    ap.add_argument("--keep-trajectories", type=Path, default=None,
+                    help="copy the trajectory CSV of every run/run-all/first row here (SECTION-PRECISION.csv)")
     args = ap.parse_args(argv)
+    global KEEP_TRAJECTORIES
+    KEEP_TRAJECTORIES = args.keep_trajectories
     cache = args.cache or default_cache_dir()
     if args.data is None:
         ap.error(f"no dataset: give --data DIR or set {DATA_ENV}")
@@ -705,6 +859,8 @@ def main(argv=None) -> int:
             body = index_tracker_section(ds, cache, args.tracker_variants.split(","), args.tracker, args.k, 0)
         elif s == "layout":
             body = layout_section(ds, cache, args.video, 128)
+        elif s == "int8":
+            body = int8_section(ds, cache, args.video, args.tracker, args.k, 0, args.rounds)
         elif s == "rescore":
             body = rescore_section(ds, cache, args.k, tuple(int(x) for x in args.rescores.split(",")))
         elif s == "geometry":
@@ -713,7 +869,7 @@ def main(argv=None) -> int:
             body = stages_section(ds, cache, args.video, args.frames, args.k, args.tracker)
         else:
             body = run_section(ds, args.data, cache, args.video, args.tracker, first=(s == "first"),
-                               geometry=(s == "run-all"))
+                               geometry=(s == "run-all"), precisions=args.precisions.split(","))
         atomic_write_text(ARTIFACTS / f"{s}.md", header(TITLES[s], argv) + body)
         print(header(TITLES[s], argv) + body, flush=True)
     atomic_write_text(args.out, assemble())

@@ -17,6 +17,7 @@ uint8; content-keyed by every image's name and bytes, written atomically, reused
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
@@ -32,6 +33,7 @@ from ..features import IMAGE_SIZE_WH, images_key, npz_member_memmap
 log = logging.getLogger(__name__)
 
 DESCRIPTOR_DIM = 128
+EXTRACT_THREADS = 2  # threads of SiftExtractor.extract (images side by side; same output as one)
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,72 @@ class LocalFeatureSets:
         return sum(s.nbytes for s in self.sets)
 
 
+class FileRows:
+    """A read-only 2-D array kept in its file (an uncompressed ``.npz`` member), read
+    with ``os.pread`` on demand: ``rows[a:b]`` (and ``rows[i]``) return fresh in-memory
+    copies, so a process holds only the rows in use. Unlike a memory map, the pages read
+    stay page cache (shared, reclaimable) and never count in this process's resident
+    memory. ``np.asarray(rows)`` reads the whole array."""
+
+    def __init__(self, path: Path, offset: int, shape: tuple[int, int], dtype):
+        self.path = Path(path)
+        self.offset = int(offset)
+        self.shape = tuple(int(s) for s in shape)
+        self.dtype = np.dtype(dtype)
+        self.ndim = len(self.shape)
+        self._row_bytes = int(np.prod(self.shape[1:], dtype=np.int64)) * self.dtype.itemsize
+        self._fd = os.open(self.path, os.O_RDONLY)
+
+    def __del__(self):
+        fd = getattr(self, "_fd", None)
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    @property
+    def nbytes(self) -> int:
+        return 0  # nothing held in process memory
+
+    def _read(self, a: int, b: int) -> np.ndarray:
+        n = max(0, b - a)
+        want = n * self._row_bytes
+        buf = os.pread(self._fd, want, self.offset + a * self._row_bytes) if want else b""
+        if len(buf) != want:
+            raise OSError(f"{self.path}: short read ({len(buf)} of {want} bytes)")
+        return np.frombuffer(bytearray(buf), self.dtype).reshape((n,) + self.shape[1:])
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            a, b, step = key.indices(self.shape[0])
+            if step == 1:
+                return self._read(a, b)
+            return self._read(0, self.shape[0])[key]
+        if isinstance(key, (int, np.integer)):
+            i = int(key) + (self.shape[0] if key < 0 else 0)
+            if not 0 <= i < self.shape[0]:
+                raise IndexError(key)
+            return self._read(i, i + 1)[0]
+        return self._read(0, self.shape[0])[key]
+
+    def __array__(self, dtype=None, copy=None):
+        a = self._read(0, self.shape[0])
+        return a if dtype is None else a.astype(dtype)
+
+
+def npz_member_rows(path: Path, key: str) -> FileRows:
+    """:class:`FileRows` of array ``key`` of an uncompressed ``.npz`` (see :func:`npz_member_memmap`)."""
+    m = npz_member_memmap(path, key)
+    try:
+        return FileRows(path, m.offset, m.shape, m.dtype)
+    finally:
+        del m
+
+
 class SiftExtractor:
     """OpenCV SIFT on grey images, capped at the strongest ``max_keypoints``."""
 
@@ -120,15 +188,37 @@ class SiftExtractor:
             img = cv2.resize(img, self.size_wh, interpolation=cv2.INTER_AREA)
         return img
 
-    def extract(self, image_paths: Sequence[Path], names: Sequence[str], progress: bool = False) -> LocalFeatureSet:
+    def extract(self, image_paths: Sequence[Path], names: Sequence[str], progress: bool = False,
+                threads: int | None = None) -> LocalFeatureSet:
+        """The features of every image, in order. ``threads`` (default
+        :data:`EXTRACT_THREADS`, at most the CPUs) decode and detect images side by side
+        (OpenCV releases the GIL), each thread with its own detector: the same features
+        as one thread, image by image (test)."""
+        import os
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
         from tqdm.auto import tqdm
+        n_threads = max(1, min(int(threads or EXTRACT_THREADS), os.cpu_count() or 1))
+        local = threading.local()
+
+        def one(item):
+            ex = getattr(local, "ex", None)
+            if ex is None:
+                ex = local.ex = self if threading.current_thread() is threading.main_thread() else \
+                    SiftExtractor(self.cfg, self.size_wh)
+            return ex.detect(ex.read_grey(*item))
+
+        items = list(zip(image_paths, names))
         pts, descs, offs = [], [], [0]
-        for p, n in tqdm(list(zip(image_paths, names)), desc="local features", unit="img", disable=not progress,
-                         leave=False):
-            k, d = self.detect(self.read_grey(p, n))
-            pts.append(k)
-            descs.append(d)
-            offs.append(offs[-1] + len(k))
+        with ThreadPoolExecutor(n_threads) as pool, tqdm(total=len(items), desc="local features", unit="img",
+                                                         disable=not progress, leave=False) as bar:
+            results = map(one, items) if n_threads == 1 else pool.map(one, items)  # in order
+            for k, d in results:
+                pts.append(k)
+                descs.append(d)
+                offs.append(offs[-1] + len(k))
+                bar.update(1)
         return LocalFeatureSet(tuple(names), np.asarray(offs, np.int64),
                                np.concatenate(pts) if pts else np.zeros((0, 2), np.float32),
                                np.concatenate(descs) if descs else np.zeros((0, DESCRIPTOR_DIM), np.uint8))
@@ -179,13 +269,15 @@ class LocalFeatureStore:
 
     @staticmethod
     def _mapped(path: Path, fs: LocalFeatureSet) -> LocalFeatureSet:
-        """``fs`` with its keypoints and descriptors memory-mapped read-only from its
-        (checked or just written) cache entry: the pages are read on access and stay
-        reclaimable page cache instead of process memory. ``fs`` itself when the entry
-        cannot be mapped or does not hold the same arrays."""
+        """``fs`` with its keypoints and descriptors read from its (checked or just
+        written) cache entry on demand (:class:`FileRows`: each image's rows copied out
+        when asked for, the file's pages left to the page cache: neither held nor
+        counted in this process's memory, unlike a memory map, whose touched pages stay
+        resident). ``fs`` itself when the entry cannot be read so or does not hold the
+        same arrays."""
         try:
-            kp = npz_member_memmap(path, "keypoints_px")
-            desc = npz_member_memmap(path, "descriptors")
+            kp = npz_member_rows(path, "keypoints_px")
+            desc = npz_member_rows(path, "descriptors")
         except (OSError, ValueError, KeyError):
             return fs
         same = all(m.shape == a.shape and m.dtype == a.dtype and (len(a) == 0 or (np.array_equal(m[:1], a[:1]) and
