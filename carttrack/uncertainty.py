@@ -119,7 +119,6 @@ def disagreement_m(traj: Trajectory, meas) -> np.ndarray:
     """(N,) metres: per frame of ``traj``, the median over the frames within
     :data:`DISAGREEMENT_HALF_WINDOW` of the distance from the tracked position to the
     nearest valid candidate of ``meas`` (the :class:`Measurements` it was tracked from)."""
-    from scipy.ndimage import median_filter
     if len(meas) != len(traj) or tuple(meas.names) != tuple(traj.names):
         raise ValueError(f"trajectory {traj.source or '(unnamed)'} ({len(traj)} frames) and measurements "
                          f"{meas.source or '(unnamed)'} ({len(meas)} frames) are not of the same frames")
@@ -128,7 +127,11 @@ def disagreement_m(traj: Trajectory, meas) -> np.ndarray:
     d = np.linalg.norm(np.asarray(meas.pos_m, float) - traj.pos_m[:, None, :], axis=2)
     d = np.where(np.asarray(meas.valid, bool), d, np.inf).min(axis=1)
     w = DISAGREEMENT_HALF_WINDOW
-    return median_filter(d, size=2 * w + 1, mode="nearest") if w > 0 else d
+    if w == 0:
+        return d
+    # the running median, the end frames repeated (numpy's windows: scipy.ndimage costs 0.5 s of import)
+    padded = np.concatenate([np.full(w, d[0]), d, np.full(w, d[-1])])
+    return np.median(np.lib.stride_tricks.sliding_window_view(padded, 2 * w + 1), axis=1)
 
 
 @dataclass(frozen=True)
