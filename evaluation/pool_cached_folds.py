@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -115,7 +116,7 @@ def main(argv=None) -> int:
         ap.error(str(e))
     ds = load_dataset(a.data)
     n_folds = sum(len(r["info"]) for r in results.values())
-    report = lb.render(results, ds, command("pool_cached_folds.py", argv), cache, a.k, a.seed, (0, n_folds))
+    report = lb.render(results, ds, command("pool_cached_folds.py", [shlex.quote(x) for x in (sys.argv[1:] if argv is None else argv)]), cache, a.k, a.seed, (0, n_folds))
     head = "\n".join(f"- options of test video(s) {', '.join(map(str, v))}: `{json.dumps(o)}`" for v, o in groups)
     report = report.replace("\n\n## Overall", f"\n{head}\n\n## Overall", 1)
     atomic_write_text(a.out, report)

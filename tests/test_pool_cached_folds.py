@@ -46,6 +46,7 @@ def test_two_option_groups_pool_into_one_report(tiny_dataset, tmp_path):
     assert pool.main(common + groups + ["--no-feature-timing", "--out", str(out)]) == 0
     text = out.read_text()
     assert f"- options of test video(s) 0: `{json.dumps(A)}`" in text
+    assert f"--group 0 '{json.dumps(A)}'" in text  # the command line can be pasted back
     # the pooled row = every frame of both folds, each fold from its own options' measurements
     ds = load_dataset(tiny_dataset)
     pe = []
