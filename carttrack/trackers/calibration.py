@@ -38,7 +38,6 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ..angles import wrap_rad
 from ..cache import atomic_write_text, stable_hash
@@ -293,6 +292,7 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
         bounds = [(lsp_lo, np.log(5.0)), (lsh_lo, np.log(np.pi / 2)), (np.log(1e-3), np.log(10.0)),
                   (0.0, 3.0), (np.log(1e-3 / (1 - 1e-3)), 0.0), (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
         x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
+        from scipy.optimize import minimize  # here: a cached fit never imports it (0.6 s)
         r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
         lsp, lsh, ltau, rho, le, a0 = r.x[:6]
         model = base.with_(sigma_pos_m=float(np.exp(lsp)), sigma_heading_rad=float(np.exp(lsh)),
@@ -312,6 +312,7 @@ def _fit(pairs, cfg: MeasurementConfig, base: MeasurementModel) -> MeasurementMo
         bounds = [(np.log(1e-2), np.log(1e3)), (np.log(1e-3), np.log(10.0)), (0.0, 3.0),
                   (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
         x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
+        from scipy.optimize import minimize  # here: a cached fit never imports it (0.6 s)
         r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
         lal, ltau, rho, a0 = r.x[:4]
         model = base.with_(cov_scale=float(np.exp(lal)), temperature=float(np.exp(ltau)), rank_decay=float(rho),
@@ -350,6 +351,7 @@ def _fit_classes(g, cfg: MeasurementConfig, base: MeasurementModel, mix, slopes0
     sb = [(lsp_lo, np.log(5.0)), (lsh_lo, np.log(np.pi))] * 3
     bounds = sb + [(np.log(1e-3), np.log(10.0)), (0.0, 3.0), (-6.0, 8.0)] + slope_bounds + BETA_BOUNDS
     x0 = [min(max(v, lo), hi) for v, (lo, hi) in zip(x0, bounds)]
+    from scipy.optimize import minimize
     r = minimize(f, x0, method="L-BFGS-B", jac=True, bounds=bounds)
     e = np.exp(r.x[:6])
     model = base.with_(sigma_pos_refined_m=float(e[0]), sigma_heading_refined_rad=float(e[1]),
