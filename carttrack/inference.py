@@ -32,7 +32,7 @@ log = logging.getLogger(__name__)
 OPSET = 17
 VERIFY_ATOL = 1e-4  # max |ORT - torch| over the L2-normalised descriptors of the verification batch
 VERIFY_IMAGES = 6
-_VERIFIED: dict[str, bytes] = {}  # model key -> verified ONNX bytes, for runs without a cache (one export per process)
+_VERIFIED: dict[str, bytes] = {}  # model key -> verified ONNX bytes: one export per process (a run without a cache, or a new cache)
 
 
 class ModelExportError(CarttrackError):
@@ -139,7 +139,8 @@ def verify(session, extractor, atol: float = VERIFY_ATOL) -> float:
 
 def load_or_export(extractor, cache_dir: Path | None, threads: int | None):
     """An ONNX Runtime session for ``extractor``: the verified model from the cache,
-    else exported, verified and (with a cache) written atomically."""
+    else the one this process exported and verified before (same key: same weights and
+    versions), else exported and verified; with a cache, written there atomically."""
     key = f"{extractor.name}-{model_key(extractor.params)}"
     path = None
     if key in _VERIFIED and cache_dir is None:
@@ -151,6 +152,10 @@ def load_or_export(extractor, cache_dir: Path | None, threads: int | None):
                 return make_session(path, threads)
             except Exception as e:  # a damaged file: export again
                 log.warning("unreadable ONNX model %s (%s): exporting again", path, type(e).__name__)
+        if key in _VERIFIED:  # exported and verified by this process already (same weights): no second export
+            atomic_write_bytes(path, _VERIFIED[key])
+            log.info("ONNX model of this process written to %s", path)
+            return make_session(_VERIFIED[key], threads)
     log.info("exporting %s to ONNX (opset %d)", extractor.name, OPSET)
     data = export_onnx(extractor)
     try:

@@ -91,20 +91,31 @@ def test_evaluate_rejects_unknown_tracker(tmp_path, tiny_dataset, capsys):
 @pytest.mark.skipif(not (SHARED / "training_list.csv").is_file(),
                     reason=f"needs the real EgoCart data at {SHARED} (absent here)")
 def test_real_video4_agrees_with_independent_scorer(tmp_path, capsys):
+    # A real-data store of two videos: the first 800 frames of video 4 (the query) and all of video 6
+    # (the reference), the real images linked and their label rows copied verbatim. Geometry off and
+    # a fresh cache: the check is the scorer's agreement on real frames, in ~20 s on 2 cores from
+    # nothing (the whole of video 4 against the four others took ~1 min, with geometry most of CI).
+    ds = tmp_path / "egocart4"
+    (ds / "images").mkdir(parents=True)
+    rows = [r for r in (SHARED / "training_list.csv").read_text().splitlines() if r.strip()]
+    v4 = sorted((r for r in rows if r.startswith("4L")), key=lambda r: int(r.split(",")[0][2:8]))[:800]
+    keep = v4 + [r for r in rows if r.startswith("6L")]
+    for r in keep:
+        name = r.split(",")[0].strip()
+        (ds / "images" / name).symlink_to(SHARED / "images" / name)
+    (ds / "training_list.csv").write_text("\n".join(keep) + "\n")
     out = tmp_path / "t.csv"
-    # Geometry off and a fresh cache: the check is the scorer's agreement, and this keeps the
-    # test at about a minute on 2 cores from nothing (with SIFT verification and odometry on
-    # and a cold cache it took most of CI's 20 minutes).
-    assert main(["run", "4", "--data", str(SHARED), "--out", str(out), "--tracker", "none",
+    assert main(["run", "4", "--data", str(ds), "--out", str(out), "--tracker", "none",
                  "--no-progress", "--no-verify", "--no-odometry",
                  "--cache", str(tmp_path / "cache")]) == 0
     text = capsys.readouterr().out
-    assert len(_rows(out)) == 3135
+    assert len(_rows(out)) == 800
     p = subprocess.run([sys.executable, str(SHARED.parent / "tools" / "score_trajectory.py"),
-                        str(SHARED / "training_list.csv"), str(out), "--video", "4", "--json"],
+                        str(ds / "training_list.csv"), str(out), "--video", "4", "--json"],
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     ref = json.loads(p.stdout)
+    assert ref["pe_median"] < 5.0  # real retrieval (2.2 m against one reference video), not a degenerate run
     assert f"pos err mean={ref['pe_mean']:.3f} m" in text
     assert f"median={ref['pe_median']:.3f} m" in text
     assert f"max={ref['pe_max']:.3f} m" in text

@@ -15,6 +15,7 @@ from carttrack.inference import ModelExportError
 def model_cache(tmp_path_factory):
     """One export for the module (a few seconds), in its own cache."""
     cache = tmp_path_factory.mktemp("onnx_cache")
+    inference._VERIFIED.clear()  # a real export here, even if an earlier test of the session exported
     EfficientNetLite0(cache_dir=cache).session()
     return cache
 
@@ -61,6 +62,19 @@ def test_model_exported_once_into_the_cache(model_cache, monkeypatch):
     assert inference.model_key(EfficientNetLite0().params) in files[0].name
 
 
+def test_a_new_cache_gets_the_model_this_process_verified_without_exporting(model_cache, tmp_path, monkeypatch):
+    data = _onnx_files(model_cache)[0].read_bytes()
+    exports = []
+    monkeypatch.setattr(inference, "_VERIFIED", {})
+    monkeypatch.setattr(inference, "export_onnx", lambda _: exports.append(1) or data)
+    EfficientNetLite0(cache_dir=tmp_path / "a").session()  # exported (the fixture's bytes) and verified
+    EfficientNetLite0(cache_dir=tmp_path / "b").session()  # a new cache: the verified bytes, no export
+    assert len(exports) == 1
+    (a,), (b,) = _onnx_files(tmp_path / "a"), _onnx_files(tmp_path / "b")
+    assert a.name == b.name and a.read_bytes() == b.read_bytes() == data
+    assert not list(b.parent.glob(".*.tmp"))
+
+
 def _reuse_export(monkeypatch, model_cache):
     """Export = the module's exported bytes (the real exporter is tested once, in the fixture)."""
     data = _onnx_files(model_cache)[0].read_bytes()
@@ -81,6 +95,7 @@ def test_damaged_cached_model_is_exported_again(model_cache, tmp_path, caplog, m
 
 def test_mismatching_export_is_rejected_and_not_cached(model_cache, tmp_path, monkeypatch):
     _reuse_export(monkeypatch, model_cache)
+    monkeypatch.setattr(inference, "_VERIFIED", {})  # nothing verified by this process yet: it exports
     real = inference.run_session
     monkeypatch.setattr(inference, "run_session", lambda s, b: real(s, b) + 0.05)
     with pytest.raises(ModelExportError, match="differs from PyTorch") as e:
@@ -95,6 +110,7 @@ def test_export_failure_is_one_clear_error(tmp_path, monkeypatch):
     def broken(*a, **k):
         raise RuntimeError("unsupported operator aten::foo\nlong traceback text")
     monkeypatch.setattr(torch.onnx, "export", broken)
+    monkeypatch.setattr(inference, "_VERIFIED", {})
     with pytest.raises(ModelExportError) as e:
         EfficientNetLite0(cache_dir=tmp_path).session()
     msg = str(e.value)

@@ -41,7 +41,9 @@ def pairs_seen(monkeypatch):
 
 
 def test_run_with_the_smoother_calibrates_on_the_references_and_beats_1nn(ds, cache, pairs_seen):
-    res = run_video(ds, 0, "cnn", "smoother", k=5, cache_dir=cache, verify=False)
+    # odometry off: its wiring into run and evaluate is tests/test_odometry_wiring.py's (a camera
+    # calibration per reference set would triple this module's time)
+    res = run_video(ds, 0, "cnn", "smoother", k=5, cache_dir=cache, verify=False, odometry=False)
     assert [v.video_id for v in res.reference] == [v for v in ds.labelled_ids if v != 0]
     assert list(res.trajectory.names) == list(res.video.names) and res.trajectory.cov is not None
     assert np.all(np.isfinite(res.trajectory.cov))
@@ -63,7 +65,7 @@ def test_run_tc_is_the_search_and_tracks_nothing(ds, cache, pairs_seen):
 
 def test_evaluate_pf_and_smoother_on_cnn(ds, cache, pairs_seen):
     ev = evaluate_lovo(ds, ["cnn"], ["none", "tc", "pf", "smoother"], k=5, cache_dir=cache, videos=[0, 1],
-                       verify=False)
+                       verify=False, odometry=False)
     assert ev.methods == ["cnn", "cnn+tc", "cnn+pf", "cnn+smoother"] and ev.videos == [0, 1]
     assert len(pairs_seen) == 2  # one store context per fold, calibrated
     for v in (0, 1):
@@ -79,7 +81,7 @@ def test_evaluate_pf_and_smoother_on_cnn(ds, cache, pairs_seen):
 def test_evaluate_a_regression_localizer(ds, cache, pairs_seen):
     folds = FoldLocalizer(cache, k=1, hidden=32, epochs=3, betas=(500.0,))  # a short PoseNet fit
     ev = evaluate_lovo(ds, ["posenet"], ["none", "tc", "pf"], k=1, cache_dir=cache, videos=[1],
-                       verify=False, fold_localizer=folds)
+                       verify=False, odometry=False, fold_localizer=folds)
     assert ev.methods == ["posenet", "posenet+pf"]
     assert ev.skipped == ["posenet+tc: skipped, tc (the 4 m temporal constraint) searches a retrieval index; "
                           "posenet is a regressor"]

@@ -615,11 +615,16 @@ def test_map_visual_odometry_equals_the_dataset_references(tmp_path):
     from carttrack.synthetic import SyntheticConfig, ensure_synthetic_store
     root = ensure_synthetic_store(tmp_path, SyntheticConfig(size="small"), progress=False)
     ds = load_dataset(root)
-    build_store_map(ds, tmp_path / "m.ctmap", cache_dir=tmp_path, verify=False)
+    # a camera calibrated on 40 frame pairs instead of 300 and sigmas on 200 steps (5 reference
+    # sets to calibrate): the map must carry this non-default config to its odometry
+    cfg = tmp_path / "odometry.toml"
+    cfg.write_text("[odometry]\ncalibration_steps = 200\n[camera]\ncalibration_pairs = 40\n")
+    build_store_map(ds, tmp_path / "m.ctmap", cache_dir=tmp_path, verify=False, odometry_config=cfg)
     m = StoreMap.load(tmp_path / "m.ctmap")
     refs = [ds.video(v) for v in ds.labelled_ids]
     query = ds.video(ds.blind_ids[0])
-    a = VisualOdometry.from_file(None, tmp_path).estimate(query, refs)
+    assert m.component("odometry").meta["config"]["camera"]["calibration_pairs"] == 40
+    a = VisualOdometry.from_file(cfg, tmp_path).estimate(query, refs)
     b = visual_odometry_from_map(m, tmp_path).estimate(query, m.reference)
     assert np.isfinite(a.dtheta_rad).sum() > len(query) // 2
     for f in ("dtheta_rad", "sigma_theta_rad", "dir_rad", "sigma_dir_rad"):
