@@ -121,10 +121,15 @@ def calibrate_camera(videos, store: LocalFeatureStore, cam_cfg: CameraSection, v
         return base.with_(info={"calibrated": False, "reason": f"only {len(ok0)} verified calibration pairs"})
     yaw_sign = 1 if sum(r * d for r, d in ok0) >= 0 else -1
 
+    seen: dict[float, tuple] = {}  # the fine grid shares 3 focal lengths with the coarse one, the answer 1
+
     def err(f):
-        ys = yaws(f)
-        e = [abs(yaw_sign * r - d) for r, d, ok, _ in ys if ok]
-        return (float(np.median(e)) if len(e) >= MIN_PAIRS else np.inf), ys
+        f = float(f)
+        if f not in seen:
+            ys = yaws(f)
+            e = [abs(yaw_sign * r - d) for r, d, ok, _ in ys if ok]
+            seen[f] = (float(np.median(e)) if len(e) >= MIN_PAIRS else np.inf), ys
+        return seen[f]
 
     grid = np.linspace(cam_cfg.focal_min_px, cam_cfg.focal_max_px, 11)
     errs = [err(f)[0] for f in grid]
