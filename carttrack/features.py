@@ -61,8 +61,15 @@ class EfficientNetLite0:
     ``"torch"`` (eager PyTorch; :meth:`model` and :meth:`feature_maps` are always torch,
     for what trains). Both give the same descriptors within float tolerance (checked at
     export), so the cache key (:attr:`params`) does not name the backend.
-    ``batch_size`` and ``threads`` default to the layout measured fastest per backend
-    (``evaluation/results_speed.md``).
+    ``batch_size``, ``threads`` (the runtime's intra-op threads) and ``streams`` (ONNX
+    Runtime only: batches run side by side, each from its own Python thread on the one
+    session; ONNX Runtime's ``run`` is thread-safe and releases the GIL) default to the
+    layout measured fastest per backend (``evaluation/results_speed.md``): for ONNX
+    Runtime batch 8, 1 thread, 2 streams (at most the CPUs). A caller that sets
+    ``threads`` and not ``streams`` gets one stream (its thread budget is kept).
+    Threads and streams do not change the descriptors: a batch's output is the same bit
+    for bit whichever layout runs it (test); the batch size may change it within float
+    tolerance.
 
     ``precision="int8"`` (ONNX Runtime only) runs the model statically quantized to int8
     (:mod:`carttrack.quantize`), its activation ranges calibrated on the images
@@ -77,11 +84,11 @@ class EfficientNetLite0:
     dim = 1280  # descriptor width (FeatureStore checks cache entries against it)
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
-    DEFAULT_LAYOUT = {"torch": (32, None), "onnx": (8, 2)}  # backend -> (batch size, threads)
+    DEFAULT_LAYOUT = {"torch": (32, None, 1), "onnx": (8, 1, 2)}  # backend -> (batch size, threads, streams)
 
     def __init__(self, batch_size: int | None = None, size_wh=IMAGE_SIZE_WH, threads: int | None = None,
                  backend: str = "onnx", cache_dir: Path | None = None, precision: str = "float32",
-                 calibration: Sequence[Path] | None = None):
+                 calibration: Sequence[Path] | None = None, streams: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
         if precision not in PRECISIONS:
@@ -95,12 +102,19 @@ class EfficientNetLite0:
         self.precision = precision
         self.calibration = [Path(p) for p in calibration] if calibration else None
         self._calibration_key = None
-        bs, th = self.DEFAULT_LAYOUT[backend]
+        bs, th, st = self.DEFAULT_LAYOUT[backend]
         self.backend = backend
         self.batch_size = int(batch_size or bs)
         if self.batch_size < 1:
             raise ValueError("batch_size must be at least 1")
         self.size_wh = tuple(size_wh)
+        if streams is not None and int(streams) < 1:
+            raise ValueError(f"streams must be at least 1 (got {streams})")
+        if streams is not None and int(streams) > 1 and backend != "onnx":
+            raise ValueError(f"streams > 1 runs on ONNX Runtime only (backend onnx, got {backend})")
+        if streams is None:  # the layout's, unless the caller set its own thread budget
+            streams = st if threads is None else 1
+        self.streams = max(1, min(int(streams), os.cpu_count() or 1))
         self.threads = threads if threads is not None else th
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self._model = None
@@ -128,7 +142,7 @@ class EfficientNetLite0:
     def float_twin(self) -> "EfficientNetLite0":
         """The float32 ONNX extractor of the same model and input size (what int8 quantizes)."""
         return EfficientNetLite0(batch_size=self.batch_size, size_wh=self.size_wh, threads=self.threads,
-                                 cache_dir=self.cache_dir)
+                                 cache_dir=self.cache_dir, streams=self.streams)
 
     def model(self):
         if self._model is None:
@@ -167,9 +181,14 @@ class EfficientNetLite0:
         return self.feature_maps(batch_rgb).mean(dim=(2, 3)).numpy()
 
     def extract(self, image_paths, names=None, progress=False) -> np.ndarray:
-        """L2-normalised descriptors (N, 1280); the next batch is decoded in a thread
-        while the current one runs through the network (OpenCV releases the GIL)."""
+        """L2-normalised descriptors (N, 1280). One stream: the next batch is decoded in a
+        thread while the current one runs through the network (OpenCV releases the GIL).
+        ``streams`` > 1: that many threads each decode a batch and run it on the one
+        ONNX Runtime session (concurrent ``run`` calls are thread-safe), batches in
+        order, at most two per stream in flight."""
+        from collections import deque
         from concurrent.futures import ThreadPoolExecutor
+        from itertools import islice
 
         from tqdm.auto import tqdm
         names = list(names) if names is not None else [Path(p).name for p in image_paths]
@@ -180,14 +199,35 @@ class EfficientNetLite0:
             return np.stack([read_image_rgb(p, nm, self.size_wh)
                              for p, nm in zip(image_paths[s:s + bs], names[s:s + bs])])
 
+        def decode_and_run(s: int) -> np.ndarray:
+            return self.pooled(decode(s))
+
         with tqdm(total=n, desc=f"features {self.name} ({self.backend})", unit="img",
-                  disable=not progress, leave=False) as bar, ThreadPoolExecutor(1) as pool:
-            pending = pool.submit(decode, 0) if n else None
-            for s in range(0, n, bs):
-                batch = pending.result()
-                pending = pool.submit(decode, s + bs) if s + bs < n else None
-                out[s:s + bs] = self.pooled(batch)
-                bar.update(len(batch))
+                  disable=not progress, leave=False) as bar:
+            if self.streams == 1 or n <= bs:
+                with ThreadPoolExecutor(1) as pool:
+                    pending = pool.submit(decode, 0) if n else None
+                    for s in range(0, n, bs):
+                        batch = pending.result()
+                        pending = pool.submit(decode, s + bs) if s + bs < n else None
+                        out[s:s + bs] = self.pooled(batch)
+                        bar.update(len(batch))
+            else:
+                self.session()  # loaded (exported, verified) once, before the streams share it
+                starts = iter(range(0, n, bs))
+                pool = ThreadPoolExecutor(self.streams)
+                try:
+                    window = deque((s, pool.submit(decode_and_run, s)) for s in islice(starts, 2 * self.streams))
+                    while window:
+                        s, fut = window.popleft()
+                        feats = fut.result()
+                        nxt = next(starts, None)
+                        if nxt is not None:
+                            window.append((nxt, pool.submit(decode_and_run, nxt)))
+                        out[s:s + len(feats)] = feats
+                        bar.update(len(feats))
+                finally:  # an error (e.g. an image that does not decode) stops the rest
+                    pool.shutdown(wait=True, cancel_futures=True)
         out /= np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
         return out
 

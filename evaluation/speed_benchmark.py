@@ -175,12 +175,25 @@ def index_tracker_section(ds, cache: Path, variants, tracker: str, k: int, seed:
 # ---------------------------------------------------------------------------- layout
 
 def images_per_s(ex: EfficientNetLite0, batch: np.ndarray, n_images: int) -> float:
+    """Images/s of ``ex.pooled`` on ``batch``; ``ex.streams`` > 1: that many Python threads
+    call it side by side (as ``extract`` does), each on its share of the batches."""
     ex.pooled(batch[:ex.batch_size])  # warm up
-    n, t0 = 0, time.perf_counter()
-    while n < n_images:
-        ex.pooled(batch[:ex.batch_size])
-        n += ex.batch_size
-    return n / (time.perf_counter() - t0)
+    if ex.streams == 1:
+        n, t0 = 0, time.perf_counter()
+        while n < n_images:
+            ex.pooled(batch[:ex.batch_size])
+            n += ex.batch_size
+        return n / (time.perf_counter() - t0)
+    from concurrent.futures import ThreadPoolExecutor
+    per = -(-n_images // (ex.batch_size * ex.streams))  # batches per stream
+
+    def stream(_):
+        for _ in range(per):
+            ex.pooled(batch[:ex.batch_size])
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(ex.streams) as pool:
+        list(pool.map(stream, range(ex.streams)))
+    return per * ex.streams * ex.batch_size / (time.perf_counter() - t0)
 
 
 def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 3) -> str:
@@ -190,15 +203,17 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 
     base = EfficientNetLite0(cache_dir=cache)
     base.session()  # exported into the cache if needed
     model = cache / "models" / "onnx" / f"{base.name}-{model_key(base.params)}.onnx"
-    configs = (("onnx", 1, False), ("onnx", 2, False), ("onnx", 2, True), ("torch", 2, False))
+    # (backend, intra-op threads, spinning, streams)
+    configs = (("onnx", 1, False, 1), ("onnx", 2, False, 1), ("onnx", 2, True, 1), ("onnx", 1, False, 2),
+               ("torch", 2, False, 1))
     sizes = (1, 4, 8, 16, 32)
     extractors = {}
-    for backend, threads, spin in configs:
+    for backend, threads, spin, streams in configs:
         for bs in sizes:
-            ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache)
+            ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache, streams=streams)
             if spin:
                 ex._session = make_session(model, threads, spinning=True)
-            extractors[(backend, threads, spin, bs)] = ex
+            extractors[(backend, threads, spin, streams, bs)] = ex
     rates = {c: [] for c in extractors}
     for _ in range(rounds):  # interleaved rounds: the other jobs' load drifts over all configs alike
         for c, ex in extractors.items():
@@ -206,11 +221,14 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 
     out = [f"Images/s by backend, intra-op threads and batch size on real frames of video {video_id}: the "
            f"median of {rounds} interleaved rounds of {n_images} images ({n_images // 4} for PyTorch).\n",
            "| backend | threads | " + " | ".join(f"batch {b}" for b in sizes) + " |", "|---|---|" + "---|" * len(sizes)]
-    for backend, threads, spin in configs:
-        what = {"torch": " eager", "onnx": ", spinning threads" if spin else ", blocking threads (default)"}[backend]
+    for backend, threads, spin, streams in configs:
+        what = {"torch": " eager", "onnx": ", spinning threads" if spin else ", blocking threads"}[backend]
+        if streams > 1:
+            what += f", {streams} streams (batches side by side from {streams} Python threads, one session)"
         out.append(f"| {backend}{what} | {threads} | " + " | ".join(
-            f"{np.median(rates[(backend, threads, spin, b)]):.0f}" for b in sizes) + " |")
-    out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} (backend -> (batch size, threads)).\n")
+            f"{np.median(rates[(backend, threads, spin, streams, b)]):.0f}" for b in sizes) + " |")
+    out.append(f"\nDefault layout: {EfficientNetLite0.DEFAULT_LAYOUT} "
+               "(backend -> (batch size, intra-op threads, streams)).\n")
     return "\n".join(out) + "\n"
 
 

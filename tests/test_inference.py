@@ -110,3 +110,53 @@ def test_verification_batch_is_seeded():
     a, b = inference.verification_batch((256, 144)), inference.verification_batch((256, 144))
     assert a.shape == (inference.VERIFY_IMAGES, 144, 256, 3) and a.dtype == np.uint8
     np.testing.assert_array_equal(a, b)
+
+
+def test_streams_give_the_same_descriptors_bit_for_bit(model_cache, tiny_dataset, monkeypatch):
+    """Batches run side by side from 2 (3) Python threads on one 1-thread session (the
+    default layout) give exactly the descriptors of one stream on a 2-thread session (the
+    layout before), in order, with more batches than are in flight and a ragged last one."""
+    import carttrack.features as features
+    monkeypatch.setattr(features.os, "cpu_count", lambda: 4)  # streams are capped at the CPUs
+    v = load_dataset(tiny_dataset).video(0)
+    n = 11
+    assert len(v) >= n
+    paths, names = v.image_paths[:n], v.names[:n]
+    for bs in (1, 2):
+        two = EfficientNetLite0(cache_dir=model_cache, batch_size=bs)
+        assert (two.threads, two.streams) == (1, 2)  # the default layout
+        before = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=2)
+        assert before.streams == 1  # a caller's own thread budget: one stream
+        three = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=1, streams=3)
+        a = before.extract(paths, names)
+        assert np.all(np.isfinite(a)) and len({r.tobytes() for r in a}) == n  # n distinct rows
+        for ex in (two, three):
+            b = ex.extract(paths, names)
+            assert b.shape == (n, 1280)
+            np.testing.assert_array_equal(a, b)
+        # each row is its own image's: the same batch extracted alone
+        np.testing.assert_array_equal(before.extract(paths[8:8 + bs], names[8:8 + bs]), a[8:8 + bs])
+
+
+def test_streams_are_capped_at_the_cpus_and_checked(monkeypatch):
+    import carttrack.features as features
+    monkeypatch.setattr(features.os, "cpu_count", lambda: 1)
+    assert EfficientNetLite0(streams=2).streams == 1
+    with pytest.raises(ValueError, match="streams must be at least 1"):
+        EfficientNetLite0(streams=0)
+    with pytest.raises(ValueError, match="ONNX Runtime only"):
+        EfficientNetLite0(backend="torch", streams=2)
+
+
+def test_a_bad_image_in_a_stream_is_one_clear_error(model_cache, tiny_dataset, tmp_path, monkeypatch):
+    import carttrack.features as features
+    from carttrack.errors import DataError
+    monkeypatch.setattr(features.os, "cpu_count", lambda: 4)
+    v = load_dataset(tiny_dataset).video(0)
+    bad = tmp_path / "broken.jpg"
+    bad.write_bytes(b"not a jpeg")
+    paths = list(v.image_paths[:6]) + [bad] + list(v.image_paths[6:9])
+    names = list(v.names[:6]) + ["broken.jpg"] + list(v.names[6:9])
+    with pytest.raises(DataError) as e:
+        EfficientNetLite0(cache_dir=model_cache, batch_size=2).extract(paths, names)
+    assert "broken.jpg" in str(e.value) and "does not decode" in str(e.value) and "\n" not in str(e.value)
