@@ -65,7 +65,8 @@ class EfficientNetLite0:
     Runtime only: batches run side by side, each from its own Python thread on the one
     session; ONNX Runtime's ``run`` is thread-safe and releases the GIL) default to the
     layout measured fastest per backend (``evaluation/results_speed.md``): for ONNX
-    Runtime batch 8, 1 thread, 2 streams (at most the CPUs). A caller that sets
+    Runtime batch 8, 2 threads, 1 stream (2 streams of 1 thread were not faster on the
+    shared 2 cores, see there; streams are capped at the CPUs). A caller that sets
     ``threads`` and not ``streams`` gets one stream (its thread budget is kept).
     Threads and streams do not change the descriptors: a batch's output is the same bit
     for bit whichever layout runs it (test); the batch size may change it within float
@@ -84,7 +85,7 @@ class EfficientNetLite0:
     dim = 1280  # descriptor width (FeatureStore checks cache entries against it)
     MEAN = (0.485, 0.456, 0.406)
     STD = (0.229, 0.224, 0.225)
-    DEFAULT_LAYOUT = {"torch": (32, None, 1), "onnx": (8, 1, 2)}  # backend -> (batch size, threads, streams)
+    DEFAULT_LAYOUT = {"torch": (32, None, 1), "onnx": (8, 2, 1)}  # backend -> (batch size, threads, streams)
 
     def __init__(self, batch_size: int | None = None, size_wh=IMAGE_SIZE_WH, threads: int | None = None,
                  backend: str = "onnx", cache_dir: Path | None = None, precision: str = "float32",

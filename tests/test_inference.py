@@ -113,9 +113,9 @@ def test_verification_batch_is_seeded():
 
 
 def test_streams_give_the_same_descriptors_bit_for_bit(model_cache, tiny_dataset, monkeypatch):
-    """Batches run side by side from 2 (3) Python threads on one 1-thread session (the
-    default layout) give exactly the descriptors of one stream on a 2-thread session (the
-    layout before), in order, with more batches than are in flight and a ragged last one."""
+    """Batches run side by side from 2 (3) Python threads on one 1-thread session give
+    exactly the descriptors of one stream on a 2-thread session (the default layout), in
+    order, with more batches than are in flight and a ragged last one."""
     import carttrack.features as features
     monkeypatch.setattr(features.os, "cpu_count", lambda: 4)  # streams are capped at the CPUs
     v = load_dataset(tiny_dataset).video(0)
@@ -123,10 +123,11 @@ def test_streams_give_the_same_descriptors_bit_for_bit(model_cache, tiny_dataset
     assert len(v) >= n
     paths, names = v.image_paths[:n], v.names[:n]
     for bs in (1, 2):
-        two = EfficientNetLite0(cache_dir=model_cache, batch_size=bs)
-        assert (two.threads, two.streams) == (1, 2)  # the default layout
-        before = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=2)
-        assert before.streams == 1  # a caller's own thread budget: one stream
+        two = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=1, streams=2)
+        assert (two.threads, two.streams) == (1, 2)
+        before = EfficientNetLite0(cache_dir=model_cache, batch_size=bs)
+        assert (before.threads, before.streams) == (2, 1)  # the default layout
+        assert EfficientNetLite0(threads=1).streams == 1  # a caller's own thread budget: one stream
         three = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=1, streams=3)
         a = before.extract(paths, names)
         assert np.all(np.isfinite(a)) and len({r.tobytes() for r in a}) == n  # n distinct rows
