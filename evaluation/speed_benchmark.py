@@ -403,7 +403,18 @@ def _extract(ctx):
     ex = EfficientNetLite0(cache_dir=ctx["cache"])
     ex.session()  # loaded, not timed
     secs, _ = _timed(ex.extract, v.image_paths[:n], v.names[:n])
-    return secs, n, "the next batch decoded in a thread while the network runs"
+    return secs, n, (f"default layout (batch {ex.batch_size}, threads {ex.threads}, {ex.streams} stream): the next "
+                     "batch decoded in a thread while the network runs")
+
+
+@stage("query features end to end, 2 streams: decode + ONNX Runtime (EfficientNetLite0.extract, streams=2)")
+def _extract_streams(ctx):
+    v, n = ctx["video"], ctx["n"]
+    ex = EfficientNetLite0(cache_dir=ctx["cache"], threads=1, streams=2)
+    ex.session()  # loaded, not timed
+    secs, _ = _timed(ex.extract, v.image_paths[:n], v.names[:n])
+    return secs, n, (f"batch {ex.batch_size}, {ex.streams} Python threads each decoding a batch and running it on the "
+                     f"one {ex.threads}-thread session (the same descriptors bit for bit)")
 
 
 @stage("cached features of the references, first time in a process: hash every image, load + checksum the npz, "
