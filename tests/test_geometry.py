@@ -390,24 +390,12 @@ def test_threaded_verification_equals_one_thread(monkeypatch):
     q, qfs = synthetic_video(2, cam, pts, desc, n=20, seed=5)
     meas = _retrieval_measurements(q, ref, ref.pos_m, ref.heading_rad)
     tabs = {}
-    cv_before = cv2.getNumThreads()
-    seen = {}
-    real_two_view = ver_mod.two_view
-
-    def two_view(*a, **kw):  # OpenCV's pool while the pair geometry runs
-        seen.setdefault(ver_mod.VERIFY_THREADS, set()).add(cv2.getNumThreads())
-        return real_two_view(*a, **kw)
-    monkeypatch.setattr(ver_mod, "two_view", two_view)
-    monkeypatch.setattr("os.cpu_count", lambda: 2)
     for n in (1, 2):
         monkeypatch.setattr(ver_mod, "VERIFY_THREADS", n)
         v = Verifier(VerifySection(), cam)
         tabs[n] = v.pair_table(meas, qfs, rfs)
         assert v.timing["frames"] == len(meas) and v.timing["pairs"] > 0
         assert len(v._memo) == int(v.timing["pairs"])
-        assert cv2.getNumThreads() == cv_before  # restored
-    # two threads of ours: OpenCV's own pool off meanwhile; one thread: as it was
-    assert seen == {1: {cv_before}, 2: {1}}
     assert (tabs[1].status == ver_mod.OK).any()
     for f in PairTable.FIELDS:
         assert np.array_equal(getattr(tabs[1], f), getattr(tabs[2], f)), f

@@ -68,35 +68,3 @@ def test_store_reads_cached_sets_by_rows(tmp_path):
             k, d = fs.get(i)
             kr, dr = ref.get(i)
             assert np.array_equal(k, kr) and np.array_equal(d, dr)
-
-
-def test_threaded_extraction_turns_opencv_pool_off_and_restores_it(tmp_path, monkeypatch):
-    """With our own threads, OpenCV's pool is 1 thread meanwhile (no threads on top of
-    ours), the setting is restored after (also after an error), and the features are
-    those of one thread with OpenCV's default pool."""
-    import carttrack.geometry.local_features as lf
-    paths = _images(tmp_path, 5)
-    names = [p.name for p in paths]
-    before = cv2.getNumThreads()
-    one = SiftExtractor().extract(paths, names, threads=1)
-    seen = []
-    real = lf.SiftExtractor.detect
-
-    def detect(self, grey):
-        seen.append(cv2.getNumThreads())
-        return real(self, grey)
-    monkeypatch.setattr(lf.SiftExtractor, "detect", detect)
-    monkeypatch.setattr(lf.os, "cpu_count", lambda: 2)
-    two = SiftExtractor().extract(paths, names, threads=2)
-    assert seen == [1] * len(paths) and cv2.getNumThreads() == before
-    assert np.array_equal(one.keypoints_px, two.keypoints_px) and np.array_equal(one.descriptors, two.descriptors)
-    seen.clear()
-    SiftExtractor().extract(paths, names, threads=1)  # one thread: OpenCV's pool as it was
-    assert seen == [before] * len(paths)
-    try:
-        SiftExtractor().extract(paths + [tmp_path / "missing.png"], names + ["missing.png"], threads=2)
-    except Exception as e:
-        assert "missing.png" in str(e)
-    else:
-        raise AssertionError("a missing image must raise")
-    assert cv2.getNumThreads() == before

@@ -16,7 +16,6 @@ uint8; content-keyed by every image's name and bytes, written atomically, reused
 """
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 from dataclasses import asdict, dataclass
@@ -35,21 +34,6 @@ log = logging.getLogger(__name__)
 
 DESCRIPTOR_DIM = 128
 EXTRACT_THREADS = 2  # threads of SiftExtractor.extract (images side by side; same output as one)
-
-
-@contextlib.contextmanager
-def opencv_threads(n: int):
-    """OpenCV's own thread pool set to ``n`` threads meanwhile (``cv2.setNumThreads`` is
-    process-wide), restored after. Where our threads already run OpenCV calls side by
-    side (one image or frame each), OpenCV's pool on top of them only adds threads that
-    wait for each other and spin (``results_speed.md``); the outputs do not depend on it
-    (tests)."""
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(int(n))
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
 
 
 @dataclass(frozen=True)
@@ -208,9 +192,8 @@ class SiftExtractor:
                 threads: int | None = None) -> LocalFeatureSet:
         """The features of every image, in order. ``threads`` (default
         :data:`EXTRACT_THREADS`, at most the CPUs) decode and detect images side by side
-        (OpenCV releases the GIL), each thread with its own detector, OpenCV's own pool
-        off meanwhile (:func:`opencv_threads`): the same features as one thread, image by
-        image (test)."""
+        (OpenCV releases the GIL), each thread with its own detector: the same features
+        as one thread, image by image (test)."""
         import os
         import threading
         from concurrent.futures import ThreadPoolExecutor
@@ -228,8 +211,8 @@ class SiftExtractor:
 
         items = list(zip(image_paths, names))
         pts, descs, offs = [], [], [0]
-        with (opencv_threads(1) if n_threads > 1 else contextlib.nullcontext()), ThreadPoolExecutor(n_threads) as pool, \
-                tqdm(total=len(items), desc="local features", unit="img", disable=not progress, leave=False) as bar:
+        with ThreadPoolExecutor(n_threads) as pool, tqdm(total=len(items), desc="local features", unit="img",
+                                                         disable=not progress, leave=False) as bar:
             results = map(one, items) if n_threads == 1 else pool.map(one, items)  # in order
             for k, d in results:
                 pts.append(k)

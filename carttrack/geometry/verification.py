@@ -45,7 +45,7 @@ from ..cache import atomic_save_npz, load_npz, stable_hash
 from ..config import VerifySection
 from ..measurement import GeometricEvidence, Measurements
 from .camera import PinholeCamera, raw_bearing_rad, raw_yaw_rad
-from .local_features import LocalFeatureSet, LocalFeatureSets, opencv_threads
+from .local_features import LocalFeatureSet, LocalFeatureSets
 
 log = logging.getLogger(__name__)
 
@@ -323,9 +323,7 @@ class Verifier:
         """The pair results of every frame's first ``k`` candidates into ``tab``. Frames
         are independent (a frame's pairs are its own; USAC is seeded per call), so
         :data:`VERIFY_THREADS` threads verify frames side by side (OpenCV and BLAS release
-        the GIL; OpenCV's own pool off meanwhile, :func:`opencv_threads`); results are
-        taken in frame order: the same table as one thread (test)."""
-        import contextlib
+        the GIL); results are taken in frame order: the same table as one thread (test)."""
         import os
         from concurrent.futures import ThreadPoolExecutor
         n_threads = max(1, min(VERIFY_THREADS, os.cpu_count() or 1))
@@ -333,8 +331,7 @@ class Verifier:
         def frame(i):
             return self._frame(meas, query, refs, cand, k, i)
         # each worker on one BLAS thread too (the caller's limit, set again in the thread)
-        with (opencv_threads(1) if n_threads > 1 else contextlib.nullcontext()), \
-                ThreadPoolExecutor(n_threads, initializer=one_blas_thread) as pool:
+        with ThreadPoolExecutor(n_threads, initializer=one_blas_thread) as pool:
             results = map(frame, frames) if n_threads == 1 else pool.map(frame, frames)  # in frame order
             for i, (row, timing) in zip(frames, results):
                 for j, g, new in row:
