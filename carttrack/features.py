@@ -67,7 +67,8 @@ class EfficientNetLite0:
     layout measured fastest per backend (``evaluation/results_speed.md``): for ONNX
     Runtime batch 8, 2 threads, 1 stream (2 streams of 1 thread were not faster on the
     shared 2 cores, see there; streams are capped at the CPUs). A caller that sets
-    ``threads`` and not ``streams`` gets one stream (its thread budget is kept).
+    ``threads`` and not ``streams`` gets one stream (its thread budget is kept); one that
+    sets ``streams`` > 1 and not ``threads`` gets one thread per stream.
     Threads and streams do not change the descriptors: a batch's output is the same bit
     for bit whichever layout runs it (test); the batch size may change it within float
     tolerance.
@@ -116,7 +117,8 @@ class EfficientNetLite0:
         if streams is None:  # the layout's, unless the caller set its own thread budget
             streams = st if threads is None else 1
         self.streams = max(1, min(int(streams), os.cpu_count() or 1))
-        self.threads = threads if threads is not None else th
+        # streams > 1 without a thread count: one intra-op thread per stream (not the 1-stream layout's)
+        self.threads = threads if threads is not None else (1 if self.streams > 1 else th)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self._model = None
         self._session = None

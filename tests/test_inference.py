@@ -128,6 +128,7 @@ def test_streams_give_the_same_descriptors_bit_for_bit(model_cache, tiny_dataset
         before = EfficientNetLite0(cache_dir=model_cache, batch_size=bs)
         assert (before.threads, before.streams) == (2, 1)  # the default layout
         assert EfficientNetLite0(threads=1).streams == 1  # a caller's own thread budget: one stream
+        assert EfficientNetLite0(streams=2).threads == 1  # streams without a thread count: 1 thread each
         three = EfficientNetLite0(cache_dir=model_cache, batch_size=bs, threads=1, streams=3)
         a = before.extract(paths, names)
         assert np.all(np.isfinite(a)) and len({r.tobytes() for r in a}) == n  # n distinct rows
