@@ -176,6 +176,12 @@ class SmootherSection:
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
     speed_mean: bool = True              # between factors' mean: the PF trajectory's local speed ahead (no pull at the ends), not zero
     speed_window_s: float = positive(1.5)  # speed_mean: the local speed is the mean forward speed over +- this long
+    motion_prior: str = "between"        # between (a Pose2 between factor per step) or wnoa (constant velocity: a velocity
+                                         # state per frame, gtsam.WnoaMotionFactorPose2; not the fixed-lag smoother)
+    cv_accel_sigma_mps2: float = positive(0.5)  # wnoa: forward and lateral acceleration noise, sqrt of its power spectral density (m/s^2 per sqrt(Hz))
+    cv_yaw_accel_sigma_radps2: float = positive(1.0)  # wnoa: angular acceleration noise, sqrt of its PSD (rad/s^2 per sqrt(Hz))
+    cv_lateral_speed_sigma_mps: float = positive(0.15)  # wnoa: prior on each frame's sideways speed (0: a cart rolls along its heading)
+    cv_speed_sigma_mps: float = positive(2.0)  # wnoa: weak prior on the forward speed (0) and turn rate (rad/s) of a frame between two gaps (keeps it well-posed)
 
 
 @dataclass(frozen=True)
@@ -316,6 +322,7 @@ CONFIG_FILES = {"pf": "pf.toml", "smoother": "smoother.toml", "fixedlag": "smoot
                 "verify": "verify.toml", "odometry": "odometry.toml"}
 CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("smoother", "association"): ("em", "max-mixture"),
+           ("smoother", "motion_prior"): ("between", "wnoa"),
            ("fixedlag", "method"): ("incremental", "batch"),
            ("verify", "matcher"): ("matmul", "bf"),
            ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac"),

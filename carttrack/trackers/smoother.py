@@ -6,6 +6,9 @@ elapsed time (:func:`carttrack.trackers.motion.between_sigmas`: a cart moves alo
 its heading, little sideways); per frame at most one ``PriorFactorPose2`` from the
 candidates, with a robust kernel (``gtsam.noiseModel.Robust``: Cauchy by default).
 The map prior is not in the graph (it enters through the particle-filter start).
+With ``smoother.motion_prior = "wnoa"`` each frame also has a velocity state and the
+coherent steps get gtsam's constant-velocity prior (``WnoaMotionFactorPose2``) instead
+of the between factor (:class:`_Factors`); the odometry factors stay as they are.
 
 Starts (``smoother.sequence_start``): the particle filter's trajectory and the most
 likely candidate sequence (:mod:`carttrack.trackers.sequence`, Viterbi over the top-K
@@ -59,6 +62,7 @@ import numpy as np
 
 from ..angles import wrap_rad
 from ..config import SmootherConfig, config_hash
+from ..errors import ConfigError
 from ..measurement import Measurements, Trajectory
 from .common import ensure_psd, frame_dt
 from .map_prior import MapPrior
@@ -75,22 +79,33 @@ WEAK_PRIOR_SIGMA = np.array([30.0, 30.0, math.pi])  # keeps frames without any u
 CHAIN_ORDER_MAX_FRAMES = 10_000
 
 
-def elimination_ordering(n: int, chain_max: int | None = None) -> gtsam.Ordering:
+def velocity_key(i: int) -> int:
+    """gtsam key of frame i's velocity state (``smoother.motion_prior = "wnoa"``); frame
+    i's pose has the key i."""
+    return int(gtsam.symbol("v", int(i)))
+
+
+def elimination_ordering(n: int, chain_max: int | None = None, velocities: bool = False) -> gtsam.Ordering:
     """Elimination order of a chain of ``n`` poses: frame order up to ``chain_max``
     (default :data:`CHAIN_ORDER_MAX_FRAMES`; no fill-in, the fastest), else nested
     dissection: frames sorted by the number of trailing zero bits of ``i + 1`` (every
     other frame first, then every fourth, ...), an elimination tree ``log2(n)`` deep:
-    bounded stack on any length, at about 1.5 times the solve time of frame order."""
-    return _ordering(int(n), n <= (CHAIN_ORDER_MAX_FRAMES if chain_max is None else chain_max))
+    bounded stack on any length, at about 1.5 times the solve time of frame order.
+    ``velocities``: each frame's velocity state (:func:`velocity_key`) right after its pose."""
+    return _ordering(int(n), n <= (CHAIN_ORDER_MAX_FRAMES if chain_max is None else chain_max), bool(velocities))
 
 
 @functools.lru_cache(maxsize=4)
-def _ordering(n: int, frame_order: bool) -> gtsam.Ordering:
+def _ordering(n: int, frame_order: bool, velocities: bool = False) -> gtsam.Ordering:
     if frame_order:
-        return gtsam.Ordering(list(range(n)))
-    x = np.arange(1, n + 1)
-    level = np.log2(x & -x).astype(int)  # trailing zero bits of i + 1
-    return gtsam.Ordering([int(i) for i in np.argsort(level, kind="stable")])
+        frames = range(n)
+    else:
+        x = np.arange(1, n + 1)
+        level = np.log2(x & -x).astype(int)  # trailing zero bits of i + 1
+        frames = [int(i) for i in np.argsort(level, kind="stable")]
+    if not velocities:
+        return gtsam.Ordering(list(frames))
+    return gtsam.Ordering([k for i in frames for k in (i, velocity_key(i))])
 
 
 def _rot3(theta: float) -> np.ndarray:
@@ -122,8 +137,26 @@ def _robust(cfg, base):
 
 
 class _Factors:
-    """Builds the graph's factors for one sequence: the motion model's between factors,
-    the odometry factors (where the sequence has odometry) and the unaries."""
+    """Builds the graph's factors for one sequence: the motion model's factors (per step a
+    blind between factor, or with ``smoother.motion_prior = "wnoa"`` a constant-velocity
+    factor), the odometry factors (where the sequence has odometry) and the unaries.
+
+    Constant velocity (``wnoa``): each frame i has a velocity state (:func:`velocity_key`):
+    the body-frame twist (forward m/s, sideways m/s, turn rate rad/s); consecutive frames
+    whose step is coherent (``0 < dt <= motion.coherence_s``) are linked by gtsam's
+    white-noise-on-acceleration prior (``gtsam.WnoaMotionFactorPose2``, power spectral
+    density ``cv_accel_sigma_mps2^2`` forward and sideways, ``cv_yaw_accel_sigma_radps2^2``
+    for the turn rate): the pose moves by the (interpolated) velocity and the velocity
+    persists, so a frame without any candidate keeps the speed of the frames around it
+    and the ends are not pulled inward. Each frame's velocity has a prior on its sideways
+    speed: 0 with std ``cv_lateral_speed_sigma_mps`` (a cart rolls along its heading, on
+    arcs: then the twist's sideways part is 0); a frame that no coherent step links to a
+    neighbour (between two gaps) has nothing else on its velocity and gets the weak prior
+    ``cv_speed_sigma_mps`` (m/s, rad/s) on its forward speed and turn rate too (on every
+    frame that prior would shrink the speed of the whole track: 0.14 m at the ends of a
+    noise-free straight track at 0.9 m/s with std 2). A step that is not coherent (a gap, or a repeated time stamp) gets the
+    blind between factor's gap model instead, and the velocities on its two sides are
+    not linked."""
 
     def __init__(self, cfg: SmootherConfig, terms: FrameTerms, t_s: np.ndarray, motion: CartMotionModel | None = None,
                  steps: list[OdometryStep | None] | None = None):
@@ -141,6 +174,66 @@ class _Factors:
         self._mh = mh
         self._weak = gtsam.noiseModel.Diagonal.Sigmas(WEAK_PRIOR_SIGMA)
         self._odom_kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(float(cfg.motion.odometry_robust_k))
+        sc = cfg.smoother
+        self.wnoa = sc.motion_prior == "wnoa"
+        if self.wnoa:
+            a, w = float(sc.cv_accel_sigma_mps2), float(sc.cv_yaw_accel_sigma_radps2)
+            self._qc = np.array([a * a, a * a, w * w])
+            lat_info = 1.0 / float(sc.cv_lateral_speed_sigma_mps) ** 2
+            self._lateral_prior = gtsam.noiseModel.Diagonal.Precisions(np.array([0.0, lat_info, 0.0]))
+            self._vel_prior = gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([sc.cv_speed_sigma_mps, sc.cv_lateral_speed_sigma_mps, sc.cv_speed_sigma_mps], float))
+            self.coherent = (self.dts > 0) & (self.dts <= cfg.motion.coherence_s)
+            self.coherent[:1] = False
+
+    def cv_factors(self) -> list:
+        """The constant-velocity part of the motion graph (``wnoa``): per frame the velocity
+        prior (sideways only where a coherent step links the frame), per coherent step the
+        WNOA factor (built once: it does not depend on the estimate)."""
+        got = self.__dict__.get("_cv")
+        if got is None:
+            zero = np.zeros(3)
+            linked = self.coherent | np.r_[self.coherent[1:], False]
+            got = [gtsam.PriorFactorVector(velocity_key(i), zero, self._lateral_prior if linked[i] else self._vel_prior)
+                   for i in range(len(self.dts))]
+            for i in np.nonzero(self.coherent)[0].tolist():
+                got.append(gtsam.WnoaMotionFactorPose2(
+                    gtsam.StateData(i - 1, velocity_key(i - 1), float(self.t_s[i - 1])),
+                    gtsam.StateData(i, velocity_key(i), float(self.t_s[i - 1] + self.dts[i])), self._qc))
+            self._cv = got
+        return got
+
+    def velocities(self, poses: np.ndarray) -> np.ndarray:
+        """A start for the velocity states (``wnoa``) from poses (N, 3): per frame the mean
+        body-frame twist (forward, sideways, turn rate) of its coherent steps in and out
+        (each ``relative_pose / dt``); 0 for a frame without one."""
+        n = len(poses)
+        out = np.zeros((n, 3))
+        if n < 2:
+            return out
+        a, b = poses[:-1], poses[1:]
+        c, s_ = np.cos(a[:, 2]), np.sin(a[:, 2])
+        d = b[:, :2] - a[:, :2]
+        dt = np.where(self.coherent[1:], self.dts[1:], 1.0)
+        tw = np.column_stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1],
+                              wrap_rad(b[:, 2] - a[:, 2])]) / dt[:, None]
+        ok = self.coherent[1:].astype(float)[:, None]
+        num, cnt = np.zeros((n, 3)), np.zeros((n, 1))
+        num[1:] += tw * ok
+        cnt[1:] += ok
+        num[:-1] += tw * ok
+        cnt[:-1] += ok
+        return np.where(cnt > 0, num / np.maximum(cnt, 1.0), 0.0)
+
+    def values(self, poses: np.ndarray, velocities: np.ndarray | None = None) -> gtsam.Values:
+        """``poses`` (N, 3) as gtsam Values, with the velocity states (``wnoa``: the given
+        ones, else :meth:`velocities` of the poses)."""
+        v = _values(poses)
+        if self.wnoa:
+            vel = self.velocities(poses) if velocities is None else velocities
+            for i, x in enumerate(np.asarray(vel, float)):
+                v.insert(velocity_key(i), x)
+        return v
 
     @property
     def has_odometry(self) -> bool:
@@ -262,8 +355,12 @@ class _Factors:
             if g is not None and g[0] is between:
                 return g[1]
         g = gtsam.NonlinearFactorGraph()
+        if self.wnoa:
+            for f in self.cv_factors():
+                g.add(f)
         for i in range(1, len(self.dts)):
-            g.add(between[i - 1])
+            if not (self.wnoa and self.coherent[i]):
+                g.add(between[i - 1])
             if self.steps[i] is not None and (est is None or not gate or self.consistent(i, est)):
                 f = odometry[i]
                 if f is not None:
@@ -300,6 +397,11 @@ def _values(poses: np.ndarray) -> gtsam.Values:
     for i, p in enumerate(poses):
         v.insert(i, gtsam.Pose2(float(p[0]), float(p[1]), float(p[2])))
     return v
+
+
+def velocities_of(values: gtsam.Values, n: int) -> np.ndarray:
+    """The velocity states (N, 3) of frames 0..n-1 in ``values`` (``wnoa``)."""
+    return np.array([values.atVector(velocity_key(i)) for i in range(n)], float).reshape(n, 3)
 
 
 def _poses(values: gtsam.Values, n: int) -> np.ndarray:
@@ -384,13 +486,15 @@ class SmootherTracker:
                 "measurement_model": self.model.params(), "calibration": self.model.info, **kw}
 
     def smooth(self, meas: Measurements, terms: FrameTerms, init: np.ndarray,
-               max_rounds: int | None = None, factors: "_Factors | None" = None) -> "SmoothResult":
+               max_rounds: int | None = None, factors: "_Factors | None" = None,
+               init_velocities: np.ndarray | None = None) -> "SmoothResult":
         """EM / max-mixture smoothing from ``init`` (N, 3), at most ``max_rounds``
         association rounds (default ``smoother.iterations``): the poses, the final graph
         and values, the chosen candidate per frame (-1: outlier), the rounds run, whether
         it converged, and the final objective (:meth:`objective`). Calling it again from
-        a result's poses continues the same iteration. ``factors`` (of this sequence)
-        may be passed to reuse its between factors."""
+        a result's poses (and, with ``smoother.motion_prior = "wnoa"``, its velocities:
+        :func:`velocities_of`) continues the same iteration. ``factors`` (of this
+        sequence) may be passed to reuse its between factors."""
         n = len(meas)
         sc = self.cfg.smoother
         fac = factors if factors is not None else self.factors(meas, terms)
@@ -401,10 +505,10 @@ class SmootherTracker:
         params.setMaxIterations(sc.max_lm_iterations)
         params.setRelativeErrorTol(1e-4)
         params.setAbsoluteErrorTol(1e-4)
-        params.setOrdering(elimination_ordering(n))  # a chain: no fill-in, no COLAMD per solve
+        params.setOrdering(elimination_ordering(n, velocities=fac.wnoa))  # a chain: no fill-in, no COLAMD per solve
         rounds = 0
         converged = False
-        values = _values(est)
+        values = fac.values(est, init_velocities)
         graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
         graph.add(weak)
         for rounds in range(1, (sc.iterations if max_rounds is None else max_rounds) + 1):
@@ -447,7 +551,8 @@ class SmootherTracker:
         if not self.cfg.smoother.marginals:
             return None
         n = len(r.est)
-        tree = r.graph.linearize(r.values).eliminateMultifrontal(elimination_ordering(n))
+        tree = r.graph.linearize(r.values).eliminateMultifrontal(
+            elimination_ordering(n, velocities=r.values.exists(velocity_key(0))))
         cov = np.empty((n, 3, 3))
         for i in range(n):
             cov[i] = tree.marginalCovariance(i)
@@ -464,11 +569,16 @@ class SmootherTracker:
         mixture log-likelihood of every frame (not its robust Gaussian approximation).
         A function of the trajectory alone: the same for every start (the weak prior
         that anchors each start's graph is not part of it). ``values`` (``est`` as gtsam
-        Values) and ``motion`` (the between factors) may be passed to save building them."""
+        Values) and ``motion`` (the between factors) may be passed to save building them.
+        With ``smoother.motion_prior = "wnoa"`` the motion factors also hold the velocity
+        states: ``values`` then carries them (the optimised ones, as :meth:`smooth` passes);
+        without ``values`` they are :meth:`_Factors.velocities` of ``est``."""
+        fac = None
         if motion is None:
-            motion = _Factors(self.cfg, terms, t_s, self.motion).motion_graph(est, gate=False)
+            fac = _Factors(self.cfg, terms, t_s, self.motion)
+            motion = fac.motion_graph(est, gate=False)
         if values is None:
-            values = _values(est)
+            values = (fac if fac is not None else _Factors(self.cfg, terms, t_s, self.motion)).values(est)
         return (float(motion.error(values)) + self.motion.reverse_penalty(est, t_s)
                 - float(np.sum(terms.path_loglik(est[:, :2], est[:, 2]))))
 
@@ -488,7 +598,8 @@ class SmootherTracker:
         start = min(results, key=lambda name: results[name].objective)
         r = results[start]
         if not r.converged and r.rounds < sc.iterations:
-            more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds, fac)
+            more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds, fac,
+                               velocities_of(r.values, n) if fac.wnoa else None)
             r = replace(more, rounds=r.rounds + more.rounds)
         cov = self.covariances(r)
         if cov is None:
@@ -503,6 +614,12 @@ class SmootherTracker:
 
 class FixedLagSmootherTracker(SmootherTracker):
     name = "fixedlag"
+
+    def __init__(self, cfg: SmootherConfig, *args, **kwargs):
+        if cfg.smoother.motion_prior != "between":
+            raise ConfigError(f"fixedlag: smoother.motion_prior = {cfg.smoother.motion_prior!r} is not supported by "
+                              "the fixed-lag smoother (only 'between'); use the tracker 'smoother' for it")
+        super().__init__(cfg, *args, **kwargs)
 
     def track(self, measurements: Measurements) -> Trajectory:
         n = len(measurements)
