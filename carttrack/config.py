@@ -178,8 +178,8 @@ class SmootherSection:
     speed_window_s: float = positive(1.5)  # speed_mean: the local speed is the mean forward speed over +- this long
     motion_prior: str = "between"        # between (a Pose2 between factor per step) or wnoa (constant velocity: a velocity
                                          # state per frame, gtsam.WnoaMotionFactorPose2; not the fixed-lag smoother)
-    cv_accel_sigma_mps2: float = positive(0.5)  # wnoa: forward and lateral acceleration noise, sqrt of its power spectral density (m/s^2 per sqrt(Hz))
-    cv_yaw_accel_sigma_radps2: float = positive(1.0)  # wnoa: angular acceleration noise, sqrt of its PSD (rad/s^2 per sqrt(Hz))
+    cv_accel_sigma_mps2: float = positive(0.15)  # wnoa: forward and lateral acceleration noise, sqrt of its power spectral density (m/s^2 per sqrt(Hz))
+    cv_yaw_accel_sigma_radps2: float = positive(0.15)  # wnoa: angular acceleration noise, sqrt of its PSD (rad/s^2 per sqrt(Hz))
     cv_lateral_speed_sigma_mps: float = positive(0.15)  # wnoa: prior on each frame's sideways speed (0: a cart rolls along its heading)
     cv_speed_sigma_mps: float = positive(2.0)  # wnoa: weak prior on the forward speed (0) and turn rate (rad/s) of a frame between two gaps (keeps it well-posed)
 
