@@ -70,8 +70,15 @@ def test_config_choice_and_rules(tmp_path):
 
 
 def test_fixedlag_rejects_the_constant_velocity_prior(tmp_path):
+    """One line naming the file and the key (``make_tracker``), and the tracker itself
+    refuses a config it would otherwise ignore."""
+    ctx = context(tmp_path, WNOA)
+    with pytest.raises(ConfigError, match=r"smoother_\d+\.toml: key 'smoother.motion_prior' .*fixedlag") as e:
+        make_tracker("fixedlag", ctx)
+    assert "\n" not in str(e.value)
+    from carttrack.trackers.smoother import FixedLagSmootherTracker
     with pytest.raises(ConfigError, match="fixedlag.*motion_prior"):
-        make_tracker("fixedlag", context(tmp_path, WNOA))
+        FixedLagSmootherTracker(load_config("fixedlag", ctx.config_path), None, None)
 
 
 @pytest.mark.parametrize("kind", ["straight", "turn"])

@@ -80,6 +80,10 @@ def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
     from .motion import CartMotionModel
 
     cfg = load_config(name, context.config_path if context is not None else None)
+    if name == "fixedlag" and cfg.smoother.motion_prior != "between":
+        from ..errors import ConfigError
+        raise ConfigError(f"{context.config_path}: key 'smoother.motion_prior' = {cfg.smoother.motion_prior!r} is not "
+                          "supported by the tracker 'fixedlag' (only 'between'; the tracker 'smoother' has it)")
     seed = context.seed if context is not None else 0
     if name == "ukf":
         from .ukf import UKFTracker
