@@ -191,3 +191,12 @@ def test_ordering_holds_every_velocity_after_its_pose():
         assert sorted(keys[0::2]) == list(range(9))
         assert keys[1::2] == [velocity_key(k) for k in keys[0::2]]
         assert velocity_key(3) == gtsam.symbol("v", 3)
+
+
+def test_deterministic(tmp_path):
+    meas, xy, h = shaped("turn", 80, 3)
+    meas = dataclasses.replace(meas, odometry=_odometry(xy, h, 3))
+    a = make_tracker("smoother", context(tmp_path, WNOA)).track(meas)
+    b = make_tracker("smoother", context(tmp_path, WNOA)).track(meas)
+    assert np.array_equal(a.pos_m, b.pos_m) and np.array_equal(a.heading_rad, b.heading_rad)
+    assert np.array_equal(a.cov, b.cov)
