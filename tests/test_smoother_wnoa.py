@@ -76,7 +76,7 @@ def test_fixedlag_rejects_the_constant_velocity_prior(tmp_path):
     with pytest.raises(ConfigError, match=r"smoother_\d+\.toml: key 'smoother.motion_prior' .*fixedlag") as e:
         make_tracker("fixedlag", ctx)
     assert "\n" not in str(e.value)
-    from carttrack.trackers.smoother import FixedLagSmootherTracker
+    from carttrack.trackers.fixedlag import FixedLagSmootherTracker
     with pytest.raises(ConfigError, match="fixedlag.*motion_prior"):
         FixedLagSmootherTracker(load_config("fixedlag", ctx.config_path), None, None)
 

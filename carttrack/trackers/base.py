@@ -100,7 +100,8 @@ def make_tracker(name: str, context: StoreContext | None = None) -> Tracker:
         return pf
     import math
 
-    from .smoother import FixedLagSmootherTracker, PFSequenceStart, SmootherTracker
+    from .fixedlag import FixedLagSmootherTracker
+    from .smoother import PFSequenceStart, SmootherTracker
     cls = SmootherTracker if name == "smoother" else FixedLagSmootherTracker
     return cls(cfg, model, map_prior, seed=seed,
                motion=CartMotionModel(cfg.motion, math.radians(cfg.smoother.min_heading_sigma_deg)),
