@@ -150,8 +150,9 @@ def load_or_export(extractor, cache_dir: Path | None, threads: int | None):
         if path.is_file():
             try:
                 return make_session(path, threads)
-            except Exception as e:  # a damaged file: export again
-                log.warning("unreadable ONNX model %s (%s): exporting again", path, type(e).__name__)
+            except Exception as e:  # a damaged file: replaced by this process's verified model, else exported again
+                log.warning("unreadable ONNX model %s (%s): %s", path, type(e).__name__,
+                            "replacing it with the one this process verified" if key in _VERIFIED else "exporting again")
         if key in _VERIFIED:  # exported and verified by this process already (same weights): no second export
             atomic_write_bytes(path, _VERIFIED[key])
             log.info("ONNX model of this process written to %s", path)
