@@ -9,11 +9,27 @@ from __future__ import annotations
 import numpy as np
 
 
+_TWO_PI = 2.0 * np.pi
+_WRAP_FAST_MIN = 32  # arrays at least this long take the in-range fast path
+
+
 def wrap_rad(angle_rad):
-    """Wrap angles to [-pi, pi)."""
+    """Wrap angles to [-pi, pi): ``(a + pi) % 2 pi - pi``.
+
+    Arrays take a fast path with the same result bit for bit: ``%`` (numpy's float
+    remainder, ~10x slower than a subtraction) is applied only to the elements whose
+    ``a + pi`` lies outside ``[0, 2 pi)``; for the others it is the identity (``fmod``
+    is exact), so they need only the two additions. NaN and inf go through ``%`` as before."""
     a = np.asarray(angle_rad, dtype=float)
-    out = (a + np.pi) % (2.0 * np.pi) - np.pi
-    return float(out) if out.ndim == 0 else out
+    if a.ndim == 0 or a.size < _WRAP_FAST_MIN:
+        out = (a + np.pi) % _TWO_PI - np.pi
+        return float(out) if out.ndim == 0 else out
+    s = a + np.pi
+    bad = ~((s >= 0.0) & (s < _TWO_PI))  # out of range, NaN and inf
+    if bad.any():
+        s[bad] %= _TWO_PI
+    s -= np.pi
+    return s
 
 
 def angle_diff_rad(a_rad, b_rad):

@@ -73,20 +73,31 @@ class MapPrior:
         xy = np.asarray(xy, float)
         pad = self._padded()
         nx, ny = self.logp.shape
-        # per coordinate (a (P, 2) array broadcast against a (2,) one runs numpy's inner loop
-        # P times over 2 elements: several times slower than two 1-D passes)
-        flat = None
-        for d, n_cells in ((0, nx), (1, ny)):
-            c = np.array(xy[..., d])  # a copy (also of a single position's 0-d coordinate)
-            c -= self.origin_m[d]
+        if xy.ndim == 2 and xy.shape[1] == 2:
+            # positions (P, 2): both coordinates as the rows of one (2, P) array (a (P, 2) array
+            # broadcast against a (2,) one runs numpy's inner loop P times over 2 elements)
+            c = xy.T.copy()
+            c -= self.origin_m[:, None]
             c /= self.cell_m
             np.floor(c, out=c)
             # outside the grid (and NaN: fmax/fmin drop it) -> the border cell of the padded grid, log(floor)
             np.fmax(c, -1.0, out=c)
+            np.fmin(c, np.array([[float(nx)], [float(ny)]]), out=c)
+            c += 1.0
+            flat = c[0] * (ny + 2.0)  # the padded grid's flat index: small integers, exact in float
+            flat += c[1]
+            return pad.ravel().take(flat.astype(np.intp))
+        flat = None
+        for d, n_cells in ((0, nx), (1, ny)):  # any other shape (..., 2), the same steps per coordinate
+            c = np.array(xy[..., d])  # a copy (also of a single position's 0-d coordinate)
+            c -= self.origin_m[d]
+            c /= self.cell_m
+            np.floor(c, out=c)
+            np.fmax(c, -1.0, out=c)
             np.fmin(c, float(n_cells), out=c)
             c += 1.0
             if flat is None:
-                flat = c * (ny + 2.0)  # the padded grid's flat index: small integers, exact in float
+                flat = c * (ny + 2.0)
             else:
                 flat += c
         return pad.ravel().take(flat.astype(np.intp))

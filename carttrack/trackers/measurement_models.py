@@ -324,8 +324,10 @@ class FrameTerms:
         q = np.einsum("pki,kij,pkj->pk", r, self.inv_cov[i], r)
         return self.logw[i] + self.log_norm[i] - 0.5 * q
 
-    def loglik(self, i: int, xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
-        """Tempered log p(z_i | s) of states (P,).
+    def loglik(self, i: int, xy: np.ndarray, heading: np.ndarray, trig: np.ndarray | None = None) -> np.ndarray:
+        """Tempered log p(z_i | s) of states (P,). ``trig`` (P, 2): ``(cos, sin)`` of
+        ``heading`` where the caller has them already (the particle filter reuses them
+        for its output statistics); computed here otherwise.
 
         Retrieval: every mixture term is ``exp(F @ W_i)`` with the state features
         ``F = (dx, dy, dx^2 + dy^2, 1, cos h, sin h)`` (position relative to the frame's
@@ -343,8 +345,11 @@ class FrameTerms:
             np.multiply(dx, dx, out=r2)
             r2 += dy * dy
             f[:, 3] = 1.0
-            np.cos(heading, out=f[:, 4])
-            np.sin(heading, out=f[:, 5])
+            if trig is None:
+                np.cos(heading, out=f[:, 4])
+                np.sin(heading, out=f[:, 5])
+            else:
+                f[:, 4:] = trig
             e = f @ w
             # terms below exp(-700) cannot change the sum (it includes the floor, ~1e-5) but would
             # send exp down its slow underflow / subnormal path

@@ -70,10 +70,17 @@ from ..odometry import Odometry
 
 
 def _reflect(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """``v`` reflected into [lo, hi] at its ends (``lo + y`` or ``lo + 2 span - y`` for
+    ``y = (v - lo) mod 2 span``). When every ``y`` already lies in [0, span] the modulo
+    (numpy's float remainder, slow) is the identity and is skipped: the same values."""
     span = hi - lo
     if span <= 0:
         return np.full_like(v, lo)
-    y = np.mod(v - lo, 2 * span)
+    y = v - lo
+    if y.size and y.min() >= 0.0 and y.max() <= span:  # NaN fails both tests: the general path
+        y += lo
+        return y
+    y = np.mod(y, 2 * span)
     return lo + np.where(y > span, 2 * span - y, y)
 
 

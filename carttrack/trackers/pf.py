@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..angles import circular_mean_rad, wrap_rad
+from ..angles import wrap_rad
 from ..config import PFConfig, config_hash
 from ..measurement import Measurements, Trajectory
 from .common import frame_dt
@@ -55,22 +55,31 @@ class PFResult:
 class _PoseStats:
     """The filter's per-frame output (weighted mean, circular mean heading, covariance,
     mean speed) computed for blocks of frames at once: the particles and weights of up
-    to ``block`` frames are kept, then reduced together (vectorised over frames)."""
+    to ``block`` frames are kept, then reduced together (vectorised over frames). The
+    particles' ``(cos, sin)`` of the heading may be handed in with them (the likelihood
+    computed them already); the circular mean is then the same as
+    :func:`~carttrack.angles.circular_mean_rad` of the headings, bit for bit."""
 
     def __init__(self, pos, head, cov, speed, particles: int, block: int = 128):
         self.out = (pos, head, cov, speed)
         self.x = np.empty((block, particles, 4))
         self.w = np.empty((block, particles))
+        self.trig = np.empty((block, particles, 2))
         self.first = 0
         self.used = 0
 
-    def add(self, i: int, X: np.ndarray, w: np.ndarray) -> None:
+    def add(self, i: int, X: np.ndarray, w: np.ndarray, trig: np.ndarray | None = None) -> None:
         if self.used == len(self.x):
             self.flush()
         if self.used == 0:
             self.first = i
         self.x[self.used] = X
         self.w[self.used] = w
+        if trig is None:
+            np.cos(X[:, 2], out=self.trig[self.used, :, 0])
+            np.sin(X[:, 2], out=self.trig[self.used, :, 1])
+        else:
+            self.trig[self.used] = trig
         self.used += 1
 
     def flush(self) -> None:
@@ -82,9 +91,12 @@ class _PoseStats:
         sl = slice(self.first, self.first + b)
         wr = w[:, None, :]                                   # (b, 1, P)
         mu = (wr @ x[..., :2])[:, 0]
-        h = circular_mean_rad(x[..., 2], w, axis=1)
+        # circular mean, as circular_mean_rad(x[..., 2], w, axis=1) computes it
+        h = np.arctan2(np.sum(w * self.trig[:b, :, 1], axis=1), np.sum(w * self.trig[:b, :, 0], axis=1))
         r = np.empty((b, x.shape[1], 3))
-        np.subtract(x[..., :2], mu[:, None, :], out=r[..., :2])
+        # per coordinate: a (b, P, 2) array broadcast against (b, 1, 2) runs the inner loop over 2 elements
+        for d in range(2):
+            np.subtract(x[..., d], mu[:, d, None], out=r[..., d])
         r[..., 2] = wrap_rad(x[..., 2] - h[:, None])
         pos[sl], head[sl] = mu, h
         cov[sl] = (r * w[..., None]).transpose(0, 2, 1) @ r
@@ -114,8 +126,9 @@ class ParticleFilter:
     def source_tag(self) -> str:
         return f"pf-{self.config_hash}"
 
-    def _log_weight(self, terms: FrameTerms, i: int, xy: np.ndarray, h: np.ndarray) -> np.ndarray:
-        ll = terms.loglik(i, xy, h)
+    def _log_weight(self, terms: FrameTerms, i: int, xy: np.ndarray, h: np.ndarray,
+                    trig: np.ndarray | None = None) -> np.ndarray:
+        ll = terms.loglik(i, xy, h, trig)
         if not self.map.is_flat:
             ll += self.map.log_prob(xy)
         return ll
@@ -162,11 +175,14 @@ class ParticleFilter:
         steps = odometry_steps(meas.odometry, n)
         X = self.initiator.initial(terms, rng=rng, meas=meas)
         logw = np.full(P, log_p)
+        trig = np.empty((P, 2))  # (cos, sin) of the particles' headings, for the likelihood and the output
         for i in range(n):
             dt = dts[i]
             if i > 0:
                 self.motion.propagate(X, dt, rng, steps[i])
-            ll = self._log_weight(terms, i, X[:, :2], X[:, 2])
+            np.cos(X[:, 2], out=trig[:, 0])
+            np.sin(X[:, 2], out=trig[:, 1])
+            ll = self._log_weight(terms, i, X[:, :2], X[:, 2], trig)
             lw = logw + ll
             mx = lw.max()
             lw -= mx
@@ -198,7 +214,7 @@ class ParticleFilter:
                 reseeded[i] = True
                 lost_s = 0.0
                 gap = False
-            stats.add(i, X, w)
+            stats.add(i, X, w, None if reseeded[i] else trig)  # a re-seed changed the particles
             if reseeded[i] or ess < pc.resample_ess_frac * P:
                 X = X[resample(w)]
                 logw = np.full(P, log_p)
