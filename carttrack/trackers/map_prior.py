@@ -82,7 +82,7 @@ class MapPrior:
             np.floor(c, out=c)
             # outside the grid (and NaN: fmax/fmin drop it) -> the border cell of the padded grid, log(floor)
             np.fmax(c, -1.0, out=c)
-            np.fmin(c, np.array([[float(nx)], [float(ny)]]), out=c)
+            np.fmin(c, self._grid_max(), out=c)
             c += 1.0
             flat = c[0] * (ny + 2.0)  # the padded grid's flat index: small integers, exact in float
             flat += c[1]
@@ -101,6 +101,13 @@ class MapPrior:
             else:
                 flat += c
         return pad.ravel().take(flat.astype(np.intp))
+
+    def _grid_max(self) -> np.ndarray:
+        """(2, 1) the grid's cell counts (nx, ny) as floats (cached)."""
+        g = self.__dict__.get("_gmax")
+        if g is None or g[0, 0] != self.logp.shape[0] or g[1, 0] != self.logp.shape[1]:
+            g = self.__dict__["_gmax"] = np.array([[float(self.logp.shape[0])], [float(self.logp.shape[1])]])
+        return g
 
     def _padded(self) -> np.ndarray:
         """logp with a one-cell border of log_floor (cached)."""

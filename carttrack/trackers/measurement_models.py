@@ -337,14 +337,13 @@ class FrameTerms:
         the particle filter's inner loop."""
         if self.isotropic:
             w, o = self._loglik_coefficients(i)
-            f = np.empty((len(xy), 6))
+            f = self._features(len(xy))  # column 3 holds the constant 1
             dx, dy, r2 = f[:, 0], f[:, 1], f[:, 2]
             # per coordinate: (P, 2) arrays broadcast against (2,) ones are several times slower
             np.subtract(xy[:, 0], o[0], out=dx)
             np.subtract(xy[:, 1], o[1], out=dy)
             np.multiply(dx, dx, out=r2)
             r2 += dy * dy
-            f[:, 3] = 1.0
             if trig is None:
                 np.cos(heading, out=f[:, 4])
                 np.sin(heading, out=f[:, 5])
@@ -357,14 +356,22 @@ class FrameTerms:
             np.exp(e, out=e)
             tot = e @ self._ones(e.shape[1])
             tot += self.floor[i]
-            with np.errstate(divide="ignore"):
-                np.log(tot, out=tot)
+            np.log(tot, out=tot)  # > 0: every term is at least exp(-700)
             tot *= self.power[i]
             return tot
         c = self._cov_comp(i, xy, heading)
         m = np.maximum(c.max(axis=1), self.logfloor[i])
         tot = m + np.log(np.exp(c - m[:, None]).sum(axis=1) + np.exp(self.logfloor[i] - m))
         return self.power[i] * tot
+
+    def _features(self, n: int) -> np.ndarray:
+        """The (n, 6) state-feature buffer of :meth:`loglik`, kept between calls (its
+        column 3 is the constant 1; the others are overwritten by every call)."""
+        f = self.__dict__.get("_feature_buf")
+        if f is None or len(f) != n:
+            f = self._feature_buf = np.empty((n, 6))
+            f[:, 3] = 1.0
+        return f
 
     def _ones(self, n: int) -> np.ndarray:
         o = getattr(self, "_ones_vec", None)

@@ -70,18 +70,20 @@ from ..odometry import Odometry
 
 
 def _reflect(v: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """``v`` reflected into [lo, hi] at its ends (``lo + y`` or ``lo + 2 span - y`` for
-    ``y = (v - lo) mod 2 span``). When every ``y`` already lies in [0, span] the modulo
-    (numpy's float remainder, slow) is the identity and is skipped: the same values."""
+    """``v`` reflected into [lo, hi] at its ends: ``lo + y`` or ``lo + 2 span - y`` for
+    ``y = (v - lo) mod 2 span``. The modulo (numpy's float remainder, ~10x slower than a
+    subtraction) is applied only where ``v - lo`` is outside [0, span]: elsewhere it is
+    the identity (``fmod`` is exact), so the values are the same bit for bit."""
     span = hi - lo
     if span <= 0:
         return np.full_like(v, lo)
     y = v - lo
-    if y.size and y.min() >= 0.0 and y.max() <= span:  # NaN fails both tests: the general path
-        y += lo
-        return y
-    y = np.mod(y, 2 * span)
-    return lo + np.where(y > span, 2 * span - y, y)
+    bad = np.flatnonzero((y < 0.0) | (y > span))  # (NaN stays NaN either way)
+    if len(bad):
+        yb = np.mod(y[bad], 2 * span)
+        y[bad] = np.where(yb > span, 2 * span - yb, yb)
+    y += lo
+    return y
 
 
 def split_dt(dt: float, cfg: MotionConfig) -> tuple[float, float]:
@@ -112,8 +114,8 @@ def pf_predict(states: np.ndarray, dt: float, cfg: MotionConfig, rng: np.random.
     dh = z[:, 1] * math.hypot(hs, cfg.gap_heading_sigma_rad_per_s * g)
     p_spin = 1.0 - math.exp(-cfg.spin_rate_per_s * dt)
     if p_spin > 0:
-        spin = rng.random(p) < p_spin
-        dh += spin * z[:, 4] * cfg.spin_sigma_rad
+        spin = np.flatnonzero(rng.random(p) < p_spin)  # few: only they get the turn (+0 elsewhere)
+        dh[spin] += z[spin, 4] * cfg.spin_sigma_rad
     h0 = states[:, 2]
     hm = 0.5 * dh
     hm += h0

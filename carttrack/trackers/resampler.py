@@ -42,5 +42,8 @@ class SystematicResampler:
         w = w / w.sum()
         w[-1] += 1e-12  # the last cumulative weight must reach every position (rounding)
         n = len(w)
-        positions = (self.rng.random() + np.arange(n)) / n
+        ar = self.__dict__.get("_arange")
+        if ar is None or len(ar) != n:
+            ar = self._arange = np.arange(n)
+        positions = (self.rng.random() + ar) / n
         return np.searchsorted(np.cumsum(w), positions, side="right").astype(np.intc)
