@@ -1,0 +1,130 @@
+"""The trackers' fast paths (issue 17 item 3) give the values of the plain formulas bit for bit."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from carttrack.angles import circular_mean_rad, wrap_rad
+from carttrack.trackers import make_tracker
+from carttrack.trackers.map_prior import MapPrior
+from carttrack.trackers.measurement_models import MeasurementModel
+from carttrack.trackers.motion import _reflect
+from carttrack.trackers.pf import _PoseStats
+from simulate import make_store, simulate_measurements, simulate_trajectory, store_context
+
+EDGES = [np.pi, -np.pi, np.nan, np.inf, -np.inf, 0.0, -0.0, 2 * np.pi, -2 * np.pi, np.nextafter(np.pi, 0.0),
+         np.nextafter(-np.pi, 0.0), 3 * np.pi, -3 * np.pi, 1e300]
+
+
+def same_bits(a, b) -> bool:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return a.shape == b.shape and np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(
+        a[~np.isnan(a)].view(np.int64), b[~np.isnan(b)].view(np.int64))
+
+
+@pytest.mark.parametrize("scale", [0.3, 2.0, 10.0, 1e4])
+def test_wrap_rad_is_the_formula_bit_for_bit(scale):
+    rng = np.random.default_rng(0)
+    a = np.concatenate([EDGES, rng.normal(0.0, scale, 5000)])
+    with np.errstate(invalid="ignore"):
+        ref = (a + np.pi) % (2.0 * np.pi) - np.pi
+        got = wrap_rad(a)
+    assert same_bits(got, ref)
+    assert np.nanmin(got) >= -np.pi and np.nanmax(got) < np.pi
+    assert same_bits(wrap_rad(a[:5]), ref[:5])                          # short arrays: the plain formula
+    assert wrap_rad(np.float64(4.0)) == (4.0 + np.pi) % (2 * np.pi) - np.pi  # a scalar stays a float
+    x = a.copy()
+    wrap_rad(x)
+    assert same_bits(x, a)                                              # the input is not modified
+
+
+@pytest.mark.parametrize("scale", [0.05, 0.3, 3.0, 100.0])
+def test_reflect_is_the_formula_bit_for_bit(scale):
+    rng = np.random.default_rng(1)
+    lo, hi = -0.3, 1.5
+    v = np.concatenate([[np.nan, lo, hi, -0.0, np.nextafter(hi, 9.0)], rng.normal(0.7, scale, 3000)])
+    span = hi - lo
+    with np.errstate(invalid="ignore"):
+        y = np.mod(v - lo, 2 * span)
+        ref = lo + np.where(y > span, 2 * span - y, y)
+        got = _reflect(v.copy(), lo, hi)
+    assert same_bits(got, ref)
+    assert np.nanmin(got) >= lo and np.nanmax(got) <= hi
+
+
+def test_pose_stats_do_not_depend_on_the_block_and_equal_the_plain_statistics():
+    rng = np.random.default_rng(2)
+    n, p = 37, 200
+    xs = [np.column_stack([rng.normal(0, 5, p), rng.normal(0, 5, p), rng.uniform(-np.pi, np.pi, p),
+                           rng.uniform(0, 1.4, p)]) for _ in range(n)]
+    ws = [rng.random(p) for _ in range(n)]
+    outs = []
+    for block, with_trig in ((1, False), (16, True), (128, True), (7, False)):
+        out = (np.zeros((n, 2)), np.zeros(n), np.zeros((n, 3, 3)), np.zeros(n))
+        st = _PoseStats(*out, p, block=block)
+        for i in range(n):
+            trig = np.column_stack([np.cos(xs[i][:, 2]), np.sin(xs[i][:, 2])]) if with_trig else None
+            st.add(i, xs[i], ws[i], trig)
+        st.flush()
+        outs.append(out)
+    for o in outs[1:]:
+        assert all(same_bits(a, b) for a, b in zip(o, outs[0]))
+    pos, head, cov, speed = outs[0]
+    for i in (0, 17, 36):
+        w = ws[i] / ws[i].sum()
+        assert same_bits(head[i], circular_mean_rad(xs[i][:, 2], w))
+        np.testing.assert_allclose(pos[i], w @ xs[i][:, :2], rtol=1e-12, atol=1e-12)
+        r = np.column_stack([xs[i][:, :2] - pos[i], wrap_rad(xs[i][:, 2] - head[i])])
+        np.testing.assert_allclose(cov[i], (r * w[:, None]).T @ r, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(speed[i], w @ xs[i][:, 3], rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def terms():
+    store = make_store()
+    rng = np.random.default_rng(3)
+    tr = simulate_trajectory(store, 60, rng)
+    return MeasurementModel().prepare(simulate_measurements(tr, store, rng, outlier_prob=0.2))
+
+
+def test_loglik_with_the_callers_trig_equals_its_own(terms):
+    rng = np.random.default_rng(4)
+    for i in (0, 10, 59):
+        xy = terms.pos_m[i, 0] + rng.normal(0, 2.0, (500, 2))
+        h = rng.uniform(-np.pi, np.pi, 500)
+        X = np.column_stack([xy, h])  # strided columns, as the particle filter passes them
+        trig = np.column_stack([np.cos(X[:, 2]), np.sin(X[:, 2])])
+        own = terms.loglik(i, X[:, :2], X[:, 2]).copy()
+        assert same_bits(terms.loglik(i, X[:, :2], X[:, 2], trig), own)
+        assert same_bits(terms.loglik(i, xy, h), own)  # the kept feature buffer carries nothing over
+        assert np.all(np.isfinite(own))
+
+
+def test_map_prior_of_positions_equals_the_per_coordinate_path():
+    rng = np.random.default_rng(5)
+    prior = MapPrior.from_poses(rng.uniform(0, 20, (400, 2)))
+    xy = np.concatenate([rng.uniform(-5, 25, (2000, 2)), [[np.nan, 1.0], [1.0, np.inf], [-1e9, 1e9]]])
+    got = prior.log_prob(xy)
+    one_by_one = np.array([prior.log_prob(p) for p in xy])  # (2,) positions: the per-coordinate path
+    assert same_bits(got, one_by_one)
+    assert same_bits(prior.log_prob(xy.reshape(1, -1, 2))[0], got)
+    assert np.all(got[-3:] == prior.log_floor)
+
+
+def test_pf_output_is_the_same_with_and_without_the_shared_trig(monkeypatch):
+    """The filter hands its (cos, sin) of the headings to the likelihood and the statistics;
+    computing them again in both gives the same trajectory bit for bit."""
+    store = make_store()
+    ctx = store_context(store)
+    rng = np.random.default_rng(6)
+    tr = simulate_trajectory(store, 120, rng)
+    meas = simulate_measurements(tr, store, rng, outlier_prob=0.2)
+    a = make_tracker("pf", ctx).track(meas)
+    from carttrack.trackers import pf as pf_module
+    real_add = pf_module._PoseStats.add
+    monkeypatch.setattr(pf_module._PoseStats, "add", lambda self, i, X, w, trig=None: real_add(self, i, X, w))
+    real_loglik = type(MeasurementModel().prepare(meas)).loglik
+    monkeypatch.setattr(type(MeasurementModel().prepare(meas)), "loglik",
+                        lambda self, i, xy, h, trig=None: real_loglik(self, i, xy, h))
+    b = make_tracker("pf", ctx).track(meas)
+    assert same_bits(a.pos_m, b.pos_m) and same_bits(a.heading_rad, b.heading_rad) and same_bits(a.cov, b.cov)
