@@ -41,25 +41,54 @@ TRACKERS = ("pf", "smoother", "fixedlag", "ukf")
 # run in a subprocess whose sys.path starts at the checkout under test
 SPEED_CHILD = r"""
 import pickle, sys, time
+import numpy as np
 sys.path.insert(0, sys.argv[1])
 from carttrack.trackers import make_tracker
 meas, ctx = pickle.load(open(sys.argv[2], "rb"))
+out = {}
 for name in sys.argv[3].split(","):
     tr = make_tracker(name, ctx)
     c0, w0 = time.process_time(), time.perf_counter()
-    tr.track(meas)
+    traj = tr.track(meas)
     print(name, time.perf_counter() - w0, time.process_time() - c0, flush=True)
+    out[name + "/pos_m"], out[name + "/heading_rad"], out[name + "/cov"] = traj.pos_m, traj.heading_rad, traj.cov
+if len(sys.argv) > 4:
+    np.savez(sys.argv[4], **out)
 """
 
 
-def speed_rows(roots: dict[str, Path], seq_file: Path, n: int, trackers, repeats: int) -> str:
+def output_rows(files: dict[str, Path], trackers) -> str:
+    """Per tracker, how far the second checkout's output is from the first's on the speed
+    sequence (the same measurements and seed): max |position| (m), |heading| (rad, wrapped),
+    |covariance| differences, and whether the three arrays are the same bit for bit."""
+    import numpy as np
+    (ta, fa), (tb, fb) = files.items()
+    a, b = np.load(fa), np.load(fb)
+    rows = [f"| tracker | max position difference (m) | max heading difference (rad) | max covariance difference "
+            f"| bit-identical ({tb} vs {ta}) |", "|---|---|---|---|---|"]
+    for name in trackers:
+        pa, pb = a[name + "/pos_m"], b[name + "/pos_m"]
+        ha, hb = a[name + "/heading_rad"], b[name + "/heading_rad"]
+        ca, cb = a[name + "/cov"], b[name + "/cov"]
+        dh = np.abs((ha - hb + np.pi) % (2 * np.pi) - np.pi)
+        same = all(np.array_equal(x, y) for x, y in ((pa, pb), (ha, hb), (ca, cb)))
+        rows.append(f"| {name} | {np.abs(pa - pb).max():.1e} | {dh.max():.1e} | {np.abs(ca - cb).max():.1e} | "
+                    f"{'yes' if same else 'no'} |")
+    return "\n".join(rows) + "\n"
+
+
+def speed_rows(roots: dict[str, Path], seq_file: Path, n: int, trackers, repeats: int,
+               outputs: dict[str, Path] | None = None) -> str:
+    """The frames/s table; with ``outputs`` (tag -> .npz path) each checkout's first run
+    also saves its trajectories there (for :func:`output_rows`)."""
     wall: dict = {}
     cpu: dict = {}
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
-    for _ in range(repeats):
+    for rep in range(repeats):
         for tag, root in roots.items():  # alternate the checkouts: both see the same machine load
-            out = subprocess.run([sys.executable, "-c", SPEED_CHILD, str(root), str(seq_file), ",".join(trackers)],
-                                 capture_output=True, text=True, env=env, cwd=str(root))
+            save = [str(outputs[tag])] if outputs and rep == 0 else []
+            out = subprocess.run([sys.executable, "-c", SPEED_CHILD, str(root), str(seq_file), ",".join(trackers),
+                                  *save], capture_output=True, text=True, env=env, cwd=str(root))
             if out.returncode != 0:
                 raise RuntimeError(f"{tag} speed run failed: {out.stderr[-2000:]}")
             for line in out.stdout.splitlines():
@@ -87,7 +116,7 @@ import cProfile, pickle, pstats, sys
 sys.path.insert(0, sys.argv[1])
 from carttrack.trackers import make_tracker
 meas, ctx = pickle.load(open(sys.argv[2], "rb"))
-groups = {"filterpy systematic_resample": ("resampling.py", "systematic_resample"),
+groups = {"resampling (SystematicResampler)": ("resampler.py", "__call__"),
           "gtsam Levenberg-Marquardt": ("~", "<built-in method gtsam.gtsam.optimize>"), "motion (pf_predict)": ("motion.py", "pf_predict"),
           "likelihood (FrameTerms.loglik)": ("measurement_models.py", "loglik"),
           "map prior": ("map_prior.py", "log_prob"), "PF output statistics": ("pf.py", "flush"),
@@ -236,12 +265,16 @@ def main(argv=None) -> int:
             seq_file.write_bytes(pickle.dumps((meas, ctx)))
             roots = {"before": args.baseline.resolve(), "after": ROOT} if args.baseline else {"this": ROOT}
             t0 = time.perf_counter()
-            table = speed_rows(roots, seq_file, len(meas), trackers, args.repeats)
+            outputs = {tag: Path(tmp) / f"out_{tag}.npz" for tag in roots}
+            table = speed_rows(roots, seq_file, len(meas), trackers, args.repeats, outputs)
+            same = output_rows(outputs, trackers) if len(roots) == 2 else ""
             prof = profile_rows(ROOT, seq_file, [t for t in ("pf", "smoother") if t in trackers])
         md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0), measurements precomputed\n\n"
                + (f"before: `{args.baseline}`; after: this checkout. " if args.baseline else "")
                + f"Median of {args.repeats} runs per checkout, the checkouts alternating "
                f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n"
+               + ("The outputs on this sequence (each checkout's first run, same measurements and seed):\n\n"
+                  + same + "\n" if same else "")
                + "Where the time goes now (this checkout, one profiled run; parts overlap where one calls "
                "another, e.g. the smoother's PF start):\n\n" + prof + "\n")
         print(table, flush=True)

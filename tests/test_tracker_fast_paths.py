@@ -128,3 +128,22 @@ def test_pf_output_is_the_same_with_and_without_the_shared_trig(monkeypatch):
                         lambda self, i, xy, h, trig=None: real_loglik(self, i, xy, h))
     b = make_tracker("pf", ctx).track(meas)
     assert same_bits(a.pos_m, b.pos_m) and same_bits(a.heading_rad, b.heading_rad) and same_bits(a.cov, b.cov)
+
+
+def test_tracker_speed_reports_whether_two_checkouts_give_the_same_output(tmp_path):
+    import importlib.util
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "evaluation" / "tracker_speed.py"
+    spec = importlib.util.spec_from_file_location("tracker_speed", script)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+    rng = np.random.default_rng(7)
+    a = {"pf/pos_m": rng.random((5, 2)), "pf/heading_rad": np.array([3.14, -3.14, 0, 1, 2]), "pf/cov": np.eye(3)[None]}
+    b = {**a, "pf/heading_rad": np.array([-3.14, -3.14, 0, 1, 2])}
+    np.savez(tmp_path / "a.npz", **a)
+    np.savez(tmp_path / "b.npz", **b)
+    np.savez(tmp_path / "c.npz", **a)
+    rows = ts.output_rows({"before": tmp_path / "a.npz", "after": tmp_path / "b.npz"}, ["pf"]).splitlines()
+    assert rows[2].startswith("| pf | 0.0e+00 | 3.2e-03 | 0.0e+00 | no |")  # wrapped: 2 pi - 6.28, not 6.28
+    rows = ts.output_rows({"before": tmp_path / "a.npz", "after": tmp_path / "c.npz"}, ["pf"]).splitlines()
+    assert rows[2].endswith("| yes |")
