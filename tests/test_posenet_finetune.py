@@ -84,16 +84,83 @@ def test_posenet_finetune_trains_caches_and_is_deterministic(videos, tmp_path, m
     # every training parameter is in the key
     keys = {pmod.PoseNetLocalizer(_store(tmp_path), seed=s, **dict(FT, **kw)).source
             for s, kw in [(0, {}), (1, {}), (0, {"finetune_lr": 1e-3}), (0, {"aug_variants": 2}),
-                          (0, {"aug_jitter": 0.1}), (0, {"finetune_from": 11}), (0, {"reduce_ch": 8})]}
-    assert len(keys) == 7
+                          (0, {"aug_jitter": 0.1}), (0, {"finetune_from": 11}), (0, {"reduce_ch": 8}),
+                          (0, {"lr_schedule": "cosine"})]}
+    assert len(keys) == 8
 
 
 def test_frozen_posenet_keeps_its_cache_key():
     """The fine-tuning fields do not enter the frozen head's key (its cached models stay valid)."""
     from carttrack.localizers.posenet import FINETUNE_KEYS, PoseNetConfig, cfg_key
     d = asdict(PoseNetConfig())
-    assert cfg_key(PoseNetConfig()) == {k: v for k, v in d.items() if k not in FINETUNE_KEYS}
+    assert cfg_key(PoseNetConfig()) == {k: v for k, v in d.items() if k not in FINETUNE_KEYS + ("lr_schedule",)}
     assert cfg_key(PoseNetConfig(finetune_from=15))["finetune_from"] == 15
+
+
+def test_constant_lr_schedule_keeps_the_cached_keys_and_others_enter_them():
+    """The keys of the models cached before ``lr_schedule`` existed (hashes pinned from
+    the code before it), for the frozen head and the fine-tuned 15-epoch configuration."""
+    from carttrack.cache import stable_hash
+    from carttrack.localizers.posenet import PoseNetConfig, cfg_key
+    ft = dict(finetune_from=15, hidden=512, epochs=15, betas=(62.5,))
+    assert stable_hash(cfg_key(PoseNetConfig())) == "ee0ed595440b6701"
+    assert stable_hash(cfg_key(PoseNetConfig(**ft))) == "0f5a7407a63342b5"
+    assert stable_hash(cfg_key(PoseNetConfig(lr_schedule="constant", **ft))) == "0f5a7407a63342b5"
+    assert cfg_key(PoseNetConfig(lr_schedule="cosine", **ft))["lr_schedule"] == "cosine"
+    assert cfg_key(PoseNetConfig(lr_schedule="cosine"))["lr_schedule"] == "cosine"
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
+        PoseNetConfig(lr_schedule="linear")
+
+
+def test_cosine_schedule_decays_over_epochs_and_the_retrain_follows_it(caplog):
+    """Cosine: epoch e runs at lr (1 + cos(pi e / epochs)) / 2 (both groups), with the horizon
+    ``cfg.epochs`` also for a shorter run; the first epoch is the constant-rate one."""
+    import logging
+    import math
+
+    from carttrack.localizers.posenet import PoseNetConfig, train_finetune
+    base = EfficientNetLite0(backend="torch")
+    shape = (192, 4, 8)  # the block-15 input of 256 x 144 frames
+    rng = np.random.default_rng(0)
+    X = [rng.normal(size=(12, int(np.prod(shape)))).astype(np.float16)]
+    Y = np.column_stack([rng.normal(size=(12, 2)) * 5, np.cos(np.arange(12)), np.sin(np.arange(12))])
+    kw = dict(finetune_from=15, hidden=8, reduce_ch=2, batch=6, betas=(62.5,), epochs=3, threads=1)
+
+    def run(schedule, epochs):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="carttrack.localizers.posenet"):
+            st, _ = train_finetune(X, Y, 62.5, PoseNetConfig(lr_schedule=schedule, **kw), 0, epochs,
+                                   base.model(), shape)
+        lrs = [r.getMessage().split(" lr ")[1].split("/") for r in caplog.records if " lr " in r.getMessage()]
+        return st, [(float(a), float(b)) for a, b in lrs]
+
+    cos3, lrs = run("cosine", 3)
+    want = [(1 + math.cos(math.pi * e / 3)) / 2 for e in range(3)]  # 1, 0.75, 0.25
+    assert np.allclose(lrs, [(1e-4 * f, 1e-3 * f) for f in want], rtol=1e-2)
+    cos2, lrs2 = run("cosine", 2)   # the final retrain for best_epoch = 2 of a 3-epoch run
+    assert np.allclose(lrs2, lrs[:2], rtol=1e-9)
+    const3, lrs_c = run("constant", 3)
+    assert lrs_c == []  # no schedule: the message carries no rates
+    const1, _ = run("constant", 1)
+    cos1, _ = run("cosine", 1)
+    assert all(np.array_equal(const1[k], cos1[k]) for k in const1)          # epoch 1: the same rate
+    assert not all(np.array_equal(const3[k], cos3[k]) for k in const3)      # the schedule is not ignored
+    again, _ = run("cosine", 3)
+    assert all(np.array_equal(again[k], cos3[k]) for k in cos3)             # deterministic
+
+
+def test_frozen_head_takes_the_schedule_too():
+    from carttrack.localizers.posenet import PoseNetConfig, train_posenet
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(40, 6))
+    Y = np.column_stack([X[:, :2] * 3, np.cos(X[:, 2]), np.sin(X[:, 2])])
+    kw = dict(hidden=8, batch=8, epochs=4)
+    c1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 1)
+    s1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="cosine", **kw), 0, 1)
+    c4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 4)
+    s4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="cosine", **kw), 0, 4)
+    assert all(np.array_equal(c1[k], s1[k]) for k in c1)
+    assert not all(np.array_equal(c4[k], s4[k]) for k in c4)
 
 
 def test_svr_on_finetuned_posenet(videos, tmp_path):  # noqa: F811

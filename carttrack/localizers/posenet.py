@@ -25,6 +25,14 @@ spatial head on the (1280, 4, 8) maps (1x1 conv to ``reduce_ch`` + ReLU, flatten
 dropout, ``hidden`` + ReLU, dropout, 4); the same loss, beta / epoch selection and final
 retrain. Adam lr ``lr`` for the head and ``finetune_lr`` for the blocks.
 
+``lr_schedule`` (both paths): ``constant`` (the default: every epoch at ``lr`` /
+``finetune_lr``) or ``cosine`` (``torch.optim.lr_scheduler.CosineAnnealingLR`` stepped per
+epoch over ``epochs``: epoch ``e`` (0-based) runs at ``lr * (1 + cos(pi e / epochs)) / 2``,
+both parameter groups). The horizon is always ``epochs`` (the validation run's length), so
+the final retrain for the selected ``best_epoch`` epochs follows the same rates as the
+validation model it copies, truncated. ``constant`` stays out of the cache key, so the
+models cached before the option existed keep their keys.
+
 ``cov_method`` picks how the validation residuals (kept with the model) become the
 covariance (:func:`carttrack.localizers.training.calibrate_cov`); it names the source,
 not the model.
@@ -54,6 +62,7 @@ from .retrieval import RetrievalIndex, RetrievalSearch
 log = logging.getLogger(__name__)
 
 BETAS = (500.0, 250.0, 125.0, 62.5)
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -74,6 +83,12 @@ class PoseNetConfig:
     aug_scale: float = 0.85
     aug_jitter: float = 0.2
     threads: int = 2                  # torch threads while training
+    lr_schedule: str = "constant"     # or "cosine": decay to ~0 at epoch ``epochs`` (see the module doc)
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"posenet option lr_schedule must be one of {', '.join(LR_SCHEDULES)} "
+                             f"(got {self.lr_schedule!r})")
 
 
 FINETUNE_KEYS = ("finetune_from", "finetune_lr", "reduce_ch", "aug_variants", "aug_scale", "aug_jitter", "threads")
@@ -86,7 +101,19 @@ def cfg_key(cfg: PoseNetConfig) -> dict:
     if cfg.finetune_from is None:
         for k in FINETUNE_KEYS:
             d.pop(k)
+    if cfg.lr_schedule == "constant":  # the rate before the option existed: the old keys
+        d.pop("lr_schedule")
     return d
+
+
+def lr_scheduler(opt, cfg: PoseNetConfig):
+    """The per-epoch scheduler of ``cfg.lr_schedule`` on ``opt`` (None: constant rate).
+    The horizon is ``cfg.epochs`` whatever the run's length, so a shorter run (the final
+    retrain for ``best_epoch`` epochs) sees the first rates of the full one."""
+    if cfg.lr_schedule == "constant":
+        return None
+    import torch
+    return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(cfg.epochs))
 
 
 def val_score(pe_m: np.ndarray, oe_deg: np.ndarray, deg_per_m: float = 10.0) -> float:
@@ -157,12 +184,14 @@ def train_finetune(Xs: list[np.ndarray], Y: np.ndarray, beta: float, cfg: PoseNe
                                 p_mean, p_scale)
         opt = torch.optim.Adam([{"params": net.backbone_parameters(), "lr": cfg.finetune_lr},
                                 {"params": net.head_parameters(), "lr": cfg.lr}], weight_decay=cfg.weight_decay)
+        sched = lr_scheduler(opt, cfg)
         Yt = torch.from_numpy(np.ascontiguousarray(Y, np.float32))
         n = len(Y)
         scores: list[float] = []
         best_state, best = None, np.inf
         for ep in range(epochs):
             t0 = time.perf_counter()
+            lrs = [g["lr"] for g in opt.param_groups]
             net.train()
             perm = rng.permutation(n)
             var = rng.integers(len(Xs), size=n)
@@ -179,7 +208,11 @@ def train_finetune(Xs: list[np.ndarray], Y: np.ndarray, beta: float, cfg: PoseNe
                 loss.backward()
                 opt.step()
                 tot += float(loss.detach()) * len(b)
+            if sched is not None:
+                sched.step()
             msg = f"epoch {ep + 1}/{epochs} loss {tot / max(n, 1):.3f} ({time.perf_counter() - t0:.0f} s)"
+            if sched is not None:
+                msg += f" lr {lrs[0]:.3g}/{lrs[1]:.3g}"
             if val is not None:
                 pos, head = xyuv_to_pose(_predict(net, val[0], 256))
                 pe, oe = position_error_m(pos, val[1].pos_m), orientation_error_deg(head, val[1].heading_rad)
@@ -206,6 +239,7 @@ def train_posenet(X: np.ndarray, Y: np.ndarray, beta: float, cfg: PoseNetConfig,
     p_mean, p_scale = Y[:, :2].mean(0), Y[:, :2].std(0) + 1e-6
     net = make_net(X.shape[1], cfg, x_mean, x_std, p_mean, p_scale)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = lr_scheduler(opt, cfg)
     Xt = torch.from_numpy(np.ascontiguousarray(X, np.float32))
     Yt = torch.from_numpy(np.ascontiguousarray(Y, np.float32))
     g = torch.Generator().manual_seed(seed)
@@ -222,6 +256,8 @@ def train_posenet(X: np.ndarray, Y: np.ndarray, beta: float, cfg: PoseNetConfig,
             opt.zero_grad()
             loss.backward()
             opt.step()
+        if sched is not None:
+            sched.step()
         if val is not None:
             pos, head = xyuv_to_pose(_predict(net, val[0]))
             sc = val_score(position_error_m(pos, val[1].pos_m), orientation_error_deg(head, val[1].heading_rad),
