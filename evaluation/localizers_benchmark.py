@@ -120,7 +120,12 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   additionally fine-tunes EfficientNet-Lite0's last stage (block 15 + head conv, BN
   statistics frozen) on cached stage inputs; it is implemented and smoke-tested but not
   benchmarked (CPU budget).
-- **posenet**: EfficientNet-Lite0 frozen entirely (full fine-tuning of a CNN on 10k images
+- **posenet, the default since 2026-12-16** = the fine-tuned configuration below with
+  `finetune_from=15, hidden=512, epochs=15, betas=[62.5]` (`evaluation/results_posenet_e15.md`:
+  better than the frozen head on all five folds). The frozen head is
+  `--option finetune_from=null --option hidden=1024 --option epochs=30
+  --option 'betas=[500,250,125,62.5]'` (`posenet.FROZEN_HEAD`, its cached models keep their keys).
+- **posenet, frozen head** (the default before): EfficientNet-Lite0 frozen entirely (full fine-tuning of a CNN on 10k images
   x 5 folds x 4 betas is impossible on 2 cores); the trainable regression head works on
   the cached global 1280-D descriptors (not the 1280x4x8 pre-pool maps: that would need a
   second 14-minute backbone pass and ~1 GB of cache). Head: standardise -> 1280->1024 ->
@@ -130,7 +135,8 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   highest-id reference video, held out) by mean position error (m) + mean orientation
   error (deg) / 10; the final head is retrained on all four reference videos with that
   beta for that many epochs. (u, v) is renormalised at test time.
-- **posenet, fine-tuned** (`--option finetune_from=15`, see `evaluation/results_posenet.md`):
+- **posenet, fine-tuned** (`finetune_from=15`, see `evaluation/results_posenet.md`; `lr_schedule`
+  `constant` (default) or `cosine`, per epoch over `epochs`):
   EfficientNet-Lite0's last stage (block 15) and head conv are trained, BatchNorm statistics
   frozen and folded into the convolutions; everything below block 15 is frozen, run once per
   image on ONNX Runtime and cached (float16 (192, 4, 8) maps, plus `aug_variants` augmented
@@ -140,7 +146,7 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   features), dropout, FC 4. Same loss, beta/epoch selection on the validation video and
   final retrain as the frozen head; Adam lr 1e-3 (head) / 1e-4 (blocks), torch threads fixed,
   deterministic algorithms.
-- **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (1024-D after ReLU,
+- **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (`hidden`-D: 512 by default, 1024 frozen head; after ReLU,
   L2-normalised) of the final head.
 - **svr-triplet / svr-posenet**: four RBF `sklearn.svm.SVR` (x, y, u, v; standardised
   targets; tube 0.1 m for x, y and 0.05 for u, v), (u, v) renormalised. C in {1, 10, 100}

@@ -172,7 +172,7 @@ def test_triplet_deterministic_and_cached(videos, tmp_path, monkeypatch):
 
 # --- PoseNet / SVR ---------------------------------------------------------------
 
-PN = dict(hidden=16, epochs=3, batch=16, betas=(500.0, 62.5))
+PN = dict(finetune_from=None, hidden=16, epochs=3, batch=16, betas=(500.0, 62.5))  # the frozen head
 PN_TRAINED = dict(PN, hidden=64, epochs=40)  # enough training to beat a constant guess
 
 

@@ -30,8 +30,8 @@ def _load(name):
         sys.path.remove(str(EVAL))
 
 
-A = {"hidden": 16, "epochs": 2, "betas": [500]}
-B = {"hidden": 16, "epochs": 3, "betas": [250]}
+A = {"finetune_from": None, "hidden": 16, "epochs": 2, "betas": [500]}  # frozen heads (quick)
+B = {"finetune_from": None, "hidden": 16, "epochs": 3, "betas": [250]}
 
 
 def test_two_option_groups_pool_into_one_report(tiny_dataset, tmp_path):

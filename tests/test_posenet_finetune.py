@@ -91,23 +91,25 @@ def test_posenet_finetune_trains_caches_and_is_deterministic(videos, tmp_path, m
 
 def test_frozen_posenet_keeps_its_cache_key():
     """The fine-tuning fields do not enter the frozen head's key (its cached models stay valid)."""
-    from carttrack.localizers.posenet import FINETUNE_KEYS, PoseNetConfig, cfg_key
-    d = asdict(PoseNetConfig())
-    assert cfg_key(PoseNetConfig()) == {k: v for k, v in d.items() if k not in FINETUNE_KEYS + ("lr_schedule",)}
-    assert cfg_key(PoseNetConfig(finetune_from=15))["finetune_from"] == 15
+    from carttrack.localizers.posenet import FINETUNE_KEYS, FROZEN_HEAD, PoseNetConfig, cfg_key
+    d = asdict(PoseNetConfig(**FROZEN_HEAD))
+    assert cfg_key(PoseNetConfig(**FROZEN_HEAD)) == {k: v for k, v in d.items()
+                                                     if k not in FINETUNE_KEYS + ("lr_schedule",)}
+    assert cfg_key(PoseNetConfig())["finetune_from"] == 15
 
 
 def test_constant_lr_schedule_keeps_the_cached_keys_and_others_enter_them():
     """The keys of the models cached before ``lr_schedule`` existed (hashes pinned from
     the code before it), for the frozen head and the fine-tuned 15-epoch configuration."""
     from carttrack.cache import stable_hash
-    from carttrack.localizers.posenet import PoseNetConfig, cfg_key
+    from carttrack.localizers.posenet import FROZEN_HEAD, PoseNetConfig, cfg_key
     ft = dict(finetune_from=15, hidden=512, epochs=15, betas=(62.5,))
-    assert stable_hash(cfg_key(PoseNetConfig())) == "ee0ed595440b6701"
+    assert stable_hash(cfg_key(PoseNetConfig(**FROZEN_HEAD))) == "ee0ed595440b6701"  # the old default
     assert stable_hash(cfg_key(PoseNetConfig(**ft))) == "0f5a7407a63342b5"
+    assert stable_hash(cfg_key(PoseNetConfig())) == "0f5a7407a63342b5"  # the default = the benchmarked models
     assert stable_hash(cfg_key(PoseNetConfig(lr_schedule="constant", **ft))) == "0f5a7407a63342b5"
     assert cfg_key(PoseNetConfig(lr_schedule="cosine", **ft))["lr_schedule"] == "cosine"
-    assert cfg_key(PoseNetConfig(lr_schedule="cosine"))["lr_schedule"] == "cosine"
+    assert cfg_key(PoseNetConfig(lr_schedule="cosine", **FROZEN_HEAD))["lr_schedule"] == "cosine"
     with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
         PoseNetConfig(lr_schedule="linear")
 
@@ -154,7 +156,7 @@ def test_frozen_head_takes_the_schedule_too():
     rng = np.random.default_rng(1)
     X = rng.normal(size=(40, 6))
     Y = np.column_stack([X[:, :2] * 3, np.cos(X[:, 2]), np.sin(X[:, 2])])
-    kw = dict(hidden=8, batch=8, epochs=4)
+    kw = dict(hidden=8, batch=8, epochs=4, finetune_from=None)
     c1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 1)
     s1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="cosine", **kw), 0, 1)
     c4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 4)

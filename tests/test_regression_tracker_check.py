@@ -36,12 +36,12 @@ def test_folds_pool_frame_weighted_and_the_json_sums_match(tiny_dataset, tmp_pat
     tiny_dataset = _unequal_videos(tiny_dataset)
     out = tmp_path / "sums.json"
     args = ["--data", str(tiny_dataset), "--localizer", "posenet", "--videos", "0,2", "--cache", str(tmp_path / "c"),
-            "--option", "hidden=16", "--option", "epochs=2", "--option", "betas=[500]",
+            "--option", "finetune_from=null", "--option", "hidden=16", "--option", "epochs=2", "--option", "betas=[500]",
             "--covs", "mcd,full", "--trackers", "smoother", "--out", str(out)]
     assert _script().main(args) == 0
     text = capsys.readouterr().out
     blob = json.loads(out.read_text())
-    assert blob["options"] == {"hidden": 16, "epochs": 2, "betas": [500]}
+    assert blob["options"] == {"finetune_from": None, "hidden": 16, "epochs": 2, "betas": [500]}
     assert set(blob["sums"]) == {"raw", "mcd/smoother", "full/smoother"}
     for key, per in blob["sums"].items():
         assert set(per) == {"0", "2"} and per["0"][0] == 12 and per["2"][0] == 8

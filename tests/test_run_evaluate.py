@@ -79,7 +79,7 @@ def test_evaluate_pf_and_smoother_on_cnn(ds, cache, pairs_seen):
 
 
 def test_evaluate_a_regression_localizer(ds, cache, pairs_seen):
-    folds = FoldLocalizer(cache, k=1, hidden=32, epochs=3, betas=(500.0,))  # a short PoseNet fit
+    folds = FoldLocalizer(cache, k=1, finetune_from=None, hidden=32, epochs=3, betas=(500.0,))  # a short frozen-head fit
     ev = evaluate_lovo(ds, ["posenet"], ["none", "tc", "pf"], k=1, cache_dir=cache, videos=[1],
                        verify=False, odometry=False, fold_localizer=folds)
     assert ev.methods == ["posenet", "posenet+pf"]

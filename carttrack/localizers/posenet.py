@@ -1,9 +1,15 @@
 """POSENET 3-DOF: pose regression from the image, and 1-NN on its internal features.
 
-The paper fine-tunes a whole CNN. On a 2-core CPU that is out of reach (10k images x
-5 folds x 4 betas), so here EfficientNet-Lite0 stays **frozen entirely** (through its
-last stage and head conv) and only a regression head is trained, on the cached
-global 1280-D descriptors of :class:`carttrack.features.FeatureStore`:
+**The default** (since 2026-12-16, ``evaluation/results_posenet_e15.md``) fine-tunes
+EfficientNet-Lite0's last stage: ``finetune_from=15``, ``hidden=512``, ``epochs=15``,
+``betas=(62.5,)`` (below). It beat the frozen head on every one of the five
+leave-one-video-out folds, PoseNet and SVR POSENET, within the 30-minute training budget.
+
+The frozen head (:data:`FROZEN_HEAD`, the default before; pass those options, e.g.
+``--option finetune_from=null --option hidden=1024 --option epochs=30 --option
+'betas=[500,250,125,62.5]'``, for its cached models): EfficientNet-Lite0 stays **frozen
+entirely** (through its last stage and head conv) and only a regression head is trained,
+on the cached global 1280-D descriptors of :class:`carttrack.features.FeatureStore`:
 
     standardise(1280) -> Linear(1280, hidden) -> ReLU -> Dropout -> Linear(hidden, 4)
     p = mean_p + scale_p * out[:2]  (metres),  q = out[2:]  (heading (u, v))
@@ -67,16 +73,16 @@ LR_SCHEDULES = ("constant", "cosine")
 
 @dataclass(frozen=True)
 class PoseNetConfig:
-    hidden: int = 1024
+    hidden: int = 512
     dropout: float = 0.3
-    epochs: int = 30
+    epochs: int = 15
     batch: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.0
-    betas: tuple = BETAS
+    betas: tuple = (62.5,)            # the beta every fold picked (frozen head: from BETAS; fine-tuned: from 125, 62.5)
     val_deg_per_m: float = 10.0
     # fine-tuning (None: EfficientNet-Lite0 frozen, the head eats the global descriptor)
-    finetune_from: int | None = None  # 15: train the last stage + head conv; 11: the last two stages
+    finetune_from: int | None = 15    # 15: train the last stage + head conv; 11: the last two stages
     finetune_lr: float = 1e-4         # Adam lr of the fine-tuned blocks (the head uses ``lr``)
     reduce_ch: int = 32               # 1x1 conv channels of the spatial head
     aug_variants: int = 3             # cached augmented variants per image (besides the plain one)
@@ -90,6 +96,9 @@ class PoseNetConfig:
             raise ValueError(f"posenet option lr_schedule must be one of {', '.join(LR_SCHEDULES)} "
                              f"(got {self.lr_schedule!r})")
 
+
+# The frozen head, the default PoseNet before 2026-12-16: these options give its cache keys.
+FROZEN_HEAD = {"finetune_from": None, "hidden": 1024, "epochs": 30, "betas": BETAS}
 
 FINETUNE_KEYS = ("finetune_from", "finetune_lr", "reduce_ch", "aug_variants", "aug_scale", "aug_jitter", "threads")
 
