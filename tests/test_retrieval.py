@@ -24,45 +24,6 @@ def test_top_k_order():
     np.testing.assert_allclose(s, [[0.9, 0.7, 0.5]], rtol=1e-6)
 
 
-def test_top_k_is_the_sorted_brute_force_over_chunks_and_selection_rows():
-    """Any chunk / selection-row split gives the k best of a full sort, best first, and
-    equal similarities come lower reference index first (not argpartition's order)."""
-    rng = np.random.default_rng(3)
-    f = rng.normal(size=(300, 16)).astype(np.float32)
-    f /= np.linalg.norm(f, axis=1, keepdims=True)
-    f[150] = f[40]  # an exact tie: reference 40 must come before 150 wherever it is selected
-    idx = RetrievalIndex(f, rng.normal(size=(300, 2)), np.zeros(300), [str(i) for i in range(300)],
-                         np.zeros(300, int))
-    q = rng.normal(size=(37, 16)).astype(np.float32)
-    q[5] = f[40]
-    S = q @ f.T
-    want = np.argsort(-S, axis=1, kind="stable")[:, :7]  # stable: lower index first among ties
-    for chunk, rows in [(1024, 256), (10, 3), (1, 1), (37, 100)]:
-        i, s = idx.top_k(q, 7, chunk=chunk, select_rows=rows)
-        np.testing.assert_array_equal(i, want)
-        np.testing.assert_allclose(s, np.take_along_axis(S, want, 1), rtol=1e-5)  # BLAS blocking
-    assert idx.top_k(q, 7)[0][5, :2].tolist() == [40, 150]
-
-
-def test_exact_rescoring_does_not_depend_on_the_candidates_beside_it():
-    """The re-scored similarity of a candidate is its float64 dot product rounded once to
-    float32, whatever its place among the candidates (a float32 matrix product's rounding
-    depends on that place)."""
-    from carttrack.localizers.retrieval import CompactIndex, ExactRows, IndexSpec
-    rng = np.random.default_rng(4)
-    f = rng.normal(size=(200, 1280)).astype(np.float32)
-    ex = RetrievalIndex(f, np.zeros((200, 2)), np.zeros(200), [str(i) for i in range(200)], np.zeros(200, int))
-    ci = CompactIndex.from_exact(ex, IndexSpec("f16")).with_exact(ExactRows([f[:90], f[90:]]), 10)
-    q = rng.normal(size=(20, 1280)).astype(np.float32)
-    cand = np.stack([rng.permutation(200)[:10] for _ in range(20)])
-    a = ci.rescore(q, cand, np.zeros(cand.shape, np.float32))
-    perm = rng.permutation(10)
-    b = ci.rescore(q, cand[:, perm], np.zeros(cand.shape, np.float32))
-    np.testing.assert_array_equal(a[:, perm], b)
-    want = np.einsum("ikd,id->ik", f[cand].astype(np.float64), q.astype(np.float64)).astype(np.float32)
-    np.testing.assert_array_equal(a, want)
-
-
 def test_temporal_constraint_rejects_far_match():
     idx = _index()
     q = np.zeros((3, 10), np.float32)

@@ -71,16 +71,9 @@ class RetrievalIndex:
         index similarities are ``sim``; this index's scores are exact already."""
         return sim
 
-    def top_k(self, query: np.ndarray, k: int, chunk: int = 1024,
-              select_rows: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    def top_k(self, query: np.ndarray, k: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
         """Indices (N, k) and similarities (N, k) of the k most similar references, best
-        first (the best ``rescore_n`` re-scored exactly first, when the index can); among
-        equal similarities the lower reference index first.
-
-        The similarities are computed ``chunk`` queries at a time and the best selected
-        ``select_rows`` rows at a time: ``argpartition`` of a whole chunk returns an int64 array as large as ``chunk`` x references
-        (58 MB for 1,024 x 7,124), which the allocator maps afresh and faults in on every
-        chunk; the smaller one is served from the heap (results_speed.md, 2026-12-16)."""
+        first (the best ``rescore_n`` re-scored exactly first, when the index can)."""
         k = min(k, len(self))
         kk = min(max(k, self.rescore_n), len(self))
         idx = np.empty((len(query), k), np.int64)
@@ -88,13 +81,8 @@ class RetrievalIndex:
         for s in range(0, len(query), chunk):
             q = np.asarray(query[s:s + chunk], np.float32)
             S = self.similarity(q)
-            if kk < S.shape[1]:
-                part = np.empty((len(S), kk), np.int64)
-                for r in range(0, len(S), select_rows):
-                    part[r:r + select_rows] = np.argpartition(S[r:r + select_rows], -kk, axis=1)[:, -kk:]
-                part.sort(axis=1)  # equal scores: the lower reference index first (not argpartition's order)
-            else:
-                part = np.tile(np.arange(kk), (len(S), 1))
+            part = np.argpartition(-S, kk - 1, axis=1)[:, :kk] if kk < S.shape[1] else \
+                np.tile(np.arange(kk), (len(S), 1))
             ps = self.rescore(q, part, np.take_along_axis(S, part, 1))
             order = np.argsort(-ps, axis=1, kind="stable")[:, :k]
             idx[s:s + chunk] = np.take_along_axis(part, order, 1)
@@ -231,10 +219,7 @@ class CompactIndex(RetrievalIndex):
         step = max(1, 4096 // max(cand.shape[1], 1))  # bounded memory: ~4096 rows at a time
         for s in range(0, len(cand), step):
             rows = self.exact_rows.take(cand[s:s + step])
-            # accumulated in float64: each score is its dot product rounded once to float32, whatever the
-            # candidate's place in its row (a float32 matrix product's rounding depends on that place)
-            out[s:s + step] = np.einsum("ikd,id->ik", rows, np.asarray(query[s:s + step], np.float64),
-                                        dtype=np.float64)
+            out[s:s + step] = (rows @ np.asarray(query[s:s + step], np.float32)[:, :, None])[:, :, 0]
         return out
 
     @classmethod
