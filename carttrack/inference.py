@@ -106,9 +106,12 @@ def export_onnx(extractor) -> bytes:
                                f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
 
 
-def make_session(model: bytes | str | Path, threads: int | None, spinning: bool = False):
-    """A CPU session; by default its worker threads block instead of spinning between
-    ops, so they leave idle cores to other work (see ``results_speed.md``)."""
+def make_session(model: bytes | str | Path, threads: int | None, spinning: bool = True):
+    """A CPU session. By default its intra-op worker threads spin briefly between ops
+    (ONNX Runtime's default) instead of blocking: on 2 idle cores `run 4 --no-verify
+    --no-odometry` took 23.6 s against 29.6 s with blocking threads (medians of 6
+    alternating rounds, the same trajectory; ``results_speed.md``, 2026-12-16 18:41);
+    ``spinning=False`` leaves the cores to other work between ops."""
     import onnxruntime as ort
     so = ort.SessionOptions()
     if threads:

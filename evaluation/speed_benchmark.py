@@ -211,8 +211,8 @@ def layout_section(ds, cache: Path, video_id: int, n_images: int, rounds: int = 
     for backend, threads, spin, streams in configs:
         for bs in sizes:
             ex = EfficientNetLite0(backend=backend, batch_size=bs, threads=threads, cache_dir=cache, streams=streams)
-            if spin:
-                ex._session = make_session(model, threads, spinning=True)
+            if backend == "onnx":  # spinning or blocking as the row says, whatever the default
+                ex._session = make_session(model, threads, spinning=spin)
             extractors[(backend, threads, spin, streams, bs)] = ex
     rates = {c: [] for c in extractors}
     for _ in range(rounds):  # interleaved rounds: the other jobs' load drifts over all configs alike

@@ -7,7 +7,7 @@ import pytest
 from carttrack import inference
 from carttrack.data import load_dataset
 from carttrack.errors import CarttrackError
-from carttrack.features import EfficientNetLite0, FeatureStore
+from carttrack.features import EfficientNetLite0, FeatureStore, read_image_rgb
 from carttrack.inference import ModelExportError
 
 
@@ -178,3 +178,18 @@ def test_a_bad_image_in_a_stream_is_one_clear_error(model_cache, tiny_dataset, t
     with pytest.raises(DataError) as e:
         EfficientNetLite0(cache_dir=model_cache, batch_size=2).extract(paths, names)
     assert "broken.jpg" in str(e.value) and "does not decode" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_sessions_spin_by_default_and_block_on_request(model_cache, tiny_dataset):
+    """The CNN session's intra-op threads spin between ops unless asked to block (the
+    measured default, results_speed.md); both give the same descriptors bit for bit."""
+    model = _onnx_files(model_cache)[0]
+    key = "session.intra_op.allow_spinning"
+    spin, block = inference.make_session(model, 2), inference.make_session(model, 2, spinning=False)
+    assert spin.get_session_options().get_session_config_entry(key) == "1"
+    assert block.get_session_options().get_session_config_entry(key) == "0"
+    ex = EfficientNetLite0(cache_dir=model_cache)
+    assert ex.session().get_session_options().get_session_config_entry(key) == "1"
+    v = load_dataset(tiny_dataset).video(0)
+    x = np.stack([read_image_rgb(p, n, ex.size_wh) for p, n in zip(v.image_paths[:3], v.names[:3])])
+    np.testing.assert_array_equal(inference.run_session(spin, x), inference.run_session(block, x))

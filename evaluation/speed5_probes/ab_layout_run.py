@@ -19,10 +19,6 @@ code = {
                 "I.make_session = lambda m, t, spinning=False: _m(m, t, True); ",
     "streams2": "from carttrack.features import EfficientNetLite0 as E; "
                 "E.DEFAULT_LAYOUT = {**E.DEFAULT_LAYOUT, 'onnx': (8, 1, 2)}; ",
-    "spinning-b32": "import carttrack.inference as I; _m = I.make_session; "
-                    "I.make_session = lambda m, t, spinning=False: _m(m, t, True); "
-                    "from carttrack.features import EfficientNetLite0 as E; "
-                    "E.DEFAULT_LAYOUT = {**E.DEFAULT_LAYOUT, 'onnx': (32, 2, 1)}; ",
 }
 outs = {}
 for rnd in range(int(sys.argv[2])):
