@@ -1,6 +1,6 @@
 """A/B of the CNN session layout end to end: `carttrack run 4 --no-verify --no-odometry` on
 fresh copies of one prepared reference cache (the query's CNN features absent, so every run
-computes them), variants alternating, N rounds. Usage: python ab_layout_run.py PREP_CACHE N
+computes them), variants alternating, N rounds. Usage: python ab_layout_run.py PREP_CACHE N [VARIANTS]
 (PREP_CACHE: made by speed_benchmark.reference_cache for video 4, float32, smoother)."""
 import filecmp
 import os
@@ -15,11 +15,15 @@ from pathlib import Path
 prep = Path(sys.argv[1])
 code = {
     "default": "",
+    "blocking": "import carttrack.inference as I; _m = I.make_session; "
+                "I.make_session = lambda m, t, spinning=True: _m(m, t, False); ",
     "spinning": "import carttrack.inference as I; _m = I.make_session; "
                 "I.make_session = lambda m, t, spinning=False: _m(m, t, True); ",
     "streams2": "from carttrack.features import EfficientNetLite0 as E; "
                 "E.DEFAULT_LAYOUT = {**E.DEFAULT_LAYOUT, 'onnx': (8, 1, 2)}; ",
 }
+if len(sys.argv) > 3:  # a comma list of the variants to run
+    code = {k: code[k] for k in sys.argv[3].split(",")}
 outs = {}
 for rnd in range(int(sys.argv[2])):
     order = list(code) if rnd % 2 == 0 else list(code)[::-1]
