@@ -1,7 +1,7 @@
-"""The same A/B as ab_layout_run.py, with everything on (`carttrack run 4` with its defaults: verification, odometry). PREP_CACHE: speed_benchmark.reference_cache(..., geometry=True). Usage: python ab_layout_run_all.py PREP_CACHE N [VARIANTS]
-fresh copies of one prepared reference cache (the query's CNN features absent, so every run
-computes them), variants alternating, N rounds. Usage: python ab_layout_run.py PREP_CACHE N [VARIANTS]
-(PREP_CACHE: made by speed_benchmark.reference_cache for video 4, float32, smoother)."""
+"""The A/B of ab_layout_run.py with everything on (`carttrack run 4` with its defaults: verification and
+odometry) on fresh copies of one prepared reference cache, variants alternating, N rounds.
+Usage: python ab_layout_run_all.py PREP_CACHE N [VARIANTS] (PREP_CACHE: made by
+speed_benchmark.reference_cache(..., geometry=True) for video 4, float32, smoother)."""
 import filecmp
 import os
 import re
