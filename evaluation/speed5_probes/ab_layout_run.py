@@ -1,7 +1,10 @@
 """A/B of the CNN session layout end to end: `carttrack run 4 --no-verify --no-odometry` on
 fresh copies of one prepared reference cache (the query's CNN features absent, so every run
-computes them), variants alternating, N rounds. Usage: python ab_layout_run.py PREP_CACHE N [VARIANTS]
-(PREP_CACHE: made by speed_benchmark.reference_cache for video 4, float32, smoother)."""
+computes them), variants alternating, N rounds.
+Usage: python ab_layout_run.py PREP_CACHE N [VARIANTS] [--everything-on]
+(PREP_CACHE: made by speed_benchmark.reference_cache for video 4, float32, smoother; with
+``--everything-on`` the runs keep `run`'s defaults, verification and odometry, and PREP_CACHE must
+be prepared with ``geometry=True``)."""
 import filecmp
 import os
 import re
@@ -12,7 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
-prep = Path(sys.argv[1])
+everything_on = "--everything-on" in sys.argv
+argv = [a for a in sys.argv if a != "--everything-on"]
+prep = Path(argv[1])
 code = {
     "default": "",
     "blocking": "import carttrack.inference as I; _m = I.make_session; "
@@ -22,10 +27,10 @@ code = {
     "streams2": "from carttrack.features import EfficientNetLite0 as E; "
                 "E.DEFAULT_LAYOUT = {**E.DEFAULT_LAYOUT, 'onnx': (8, 1, 2)}; ",
 }
-if len(sys.argv) > 3:  # a comma list of the variants to run
-    code = {k: code[k] for k in sys.argv[3].split(",")}
+if len(argv) > 3:  # a comma list of the variants to run
+    code = {k: code[k] for k in argv[3].split(",")}
 outs = {}
-for rnd in range(int(sys.argv[2])):
+for rnd in range(int(argv[2])):
     order = list(code) if rnd % 2 == 0 else list(code)[::-1]
     for tag in order:
         tmp = Path(tempfile.mkdtemp(prefix=f"abl_{tag}_", dir="/tmp"))
@@ -33,7 +38,7 @@ for rnd in range(int(sys.argv[2])):
         shutil.copytree(prep, cache, symlinks=True)
         out = tmp / "t.csv"
         args = ["run", "4", "--data", "/work/shared/egocart", "--tracker", "smoother", "--no-plot", "--no-progress",
-                "--no-verify", "--no-odometry", "--out", str(out), "--cache", str(cache)]
+                "--out", str(out), "--cache", str(cache)] + ([] if everything_on else ["--no-verify", "--no-odometry"])
         py = code[tag] + f"import sys; from carttrack.cli import main; sys.exit(main({args!r}))"
         la = os.getloadavg()[0]
         t0 = time.perf_counter()
