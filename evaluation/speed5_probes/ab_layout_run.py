@@ -17,6 +17,8 @@ from pathlib import Path
 
 everything_on = "--everything-on" in sys.argv
 argv = [a for a in sys.argv if a != "--everything-on"]
+if len(argv) < 3:
+    sys.exit("usage: python ab_layout_run.py PREP_CACHE N [VARIANTS] [--everything-on]")
 prep = Path(argv[1])
 code = {
     "default": "",
