@@ -258,6 +258,8 @@ class BatchWorker:
             row["error"] = f"{type(e).__name__}: {e}"
         row["seconds"] = time.perf_counter() - t0
         row["error"] = " ".join(str(row["error"]).split())  # one line
+        from .cache import flush_digest_memos
+        flush_digest_memos()  # a Ray actor may be killed without running the exit hooks
         return row
 
 

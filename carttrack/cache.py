@@ -19,6 +19,7 @@ a bad CRC, a missing or wrong checksum) into :class:`CorruptCacheEntry`, a
 """
 from __future__ import annotations
 
+import atexit
 import errno
 import hashlib
 import io
@@ -295,6 +296,7 @@ def _read_input(path, what: str = "file") -> bytes:
 _FILE_DIGESTS: dict[str, tuple[tuple, bytes]] = {}  # path -> (its stat signature, sha256 of its bytes)
 _DIGEST_MEMOS: dict[Path, bool] = {}  # persistent memo files in use -> whether file_digest hashed a file since
 DIGEST_MEMO_VERSION = 1
+_FLUSH_AT_EXIT = False  # flush_digest_memos is registered with atexit (once)
 
 
 def digest_memo_path(cache_dir) -> Path:
@@ -306,15 +308,23 @@ def use_digest_memo(cache_dir) -> None:
     processes skip re-reading unchanged files: each entry is used only while the file's
     stat signature (size, mtime_ns, ctime_ns, inode, device) is the one it was hashed
     with, exactly as within one process. Read once per process; written (merged,
-    atomically) by :func:`hash_files` when it hashed new files. An unreadable memo
-    is ignored (the files are hashed again)."""
+    atomically, without the entries of files that no longer exist) by
+    :func:`flush_digest_memos`, which runs at the process's exit and may be called
+    earlier: once per process rather than after every :func:`hash_files` (each write
+    re-reads and rewrites the whole memo, megabytes for a store). An unreadable memo is
+    ignored (the files are hashed again); a process that dies without exiting loses only
+    its new digests."""
+    global _FLUSH_AT_EXIT
     if cache_dir is None:
         return
     path = digest_memo_path(cache_dir)
     if path in _DIGEST_MEMOS:
         return
     known = _merge_digest_memo(path)
-    _DIGEST_MEMOS[path] = len(_FILE_DIGESTS) > known  # this process knows more: written at the next hash_files
+    _DIGEST_MEMOS[path] = len(_FILE_DIGESTS) > known  # this process knows more: written at the flush
+    if not _FLUSH_AT_EXIT:
+        atexit.register(flush_digest_memos)
+        _FLUSH_AT_EXIT = True
 
 
 def _merge_digest_memo(path: Path) -> int:
@@ -336,13 +346,24 @@ def _merge_digest_memo(path: Path) -> int:
     return len(entries)
 
 
-def _save_digest_memos() -> None:
+def release_digest_memo(cache_dir) -> None:
+    """Stop keeping this process's digests in ``cache_dir``'s memo (its new digests are
+    not written there, now or at exit); :func:`use_digest_memo` takes it up again."""
+    if cache_dir is not None:
+        _DIGEST_MEMOS.pop(digest_memo_path(cache_dir), None)
+
+
+def flush_digest_memos() -> None:
+    """Write every memo of :func:`use_digest_memo` that this process has new digests for
+    (merged with what other processes added meanwhile; entries of files that no longer
+    exist are dropped, so the memo does not grow with deleted files)."""
     for path, dirty in list(_DIGEST_MEMOS.items()):
         if not dirty:
             continue
         _merge_digest_memo(path)  # keep what other processes added meanwhile
         try:
-            atomic_write_text(path, json.dumps({k: [*sig, d.hex()] for k, (sig, d) in _FILE_DIGESTS.items()}))
+            atomic_write_text(path, json.dumps({k: [*sig, d.hex()] for k, (sig, d) in _FILE_DIGESTS.items()
+                                                if os.path.exists(k)}))
         except OSError as e:
             log.warning("cannot write the file-digest memo %s (%s)", path, e)
         _DIGEST_MEMOS[path] = False
@@ -378,8 +399,6 @@ def hash_files(paths, names=None) -> str:
         h.update((names[i] if names is not None else Path(p).name).encode())
         h.update(b"\0")
         h.update(file_digest(p))
-    if _DIGEST_MEMOS:
-        _save_digest_memos()
     return h.hexdigest()[:16]
 
 

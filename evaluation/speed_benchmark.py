@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import json
 import os
 import re
 import shutil
@@ -767,6 +768,16 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo, localizer_options=opts)
     make_tracker(tracker, ctx)
     fit_covariance_calibration(tracker, ctx, dest)
+    # the image-digest memo as the runs that made these artifacts would leave it: the reference
+    # images only (this process knows every video's digests from the source cache; the query is new)
+    from carttrack.cache import digest_memo_path, flush_digest_memos, release_digest_memo
+    flush_digest_memos()
+    release_digest_memo(dest)
+    memo = digest_memo_path(dest)
+    entries = json.loads(memo.read_text()) if memo.is_file() else {}
+    keep = {os.fspath(p) for r in refs for p in r.image_paths}
+    memo.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(memo, json.dumps({k: v for k, v in entries.items() if k in keep}))
 
 
 def run_section(ds, data: Path, cache: Path, video_id: int, tracker: str, first: bool,

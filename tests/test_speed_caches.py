@@ -92,9 +92,12 @@ def test_file_digests_persist_across_processes_while_the_files_are_unchanged(tmp
     memo_dir = tmp_path / "cache"
     cache.use_digest_memo(memo_dir)
     h = cache.hash_files(files)
-    assert len(reads) == 3 and cache.digest_memo_path(memo_dir).is_file()
+    assert len(reads) == 3 and not cache.digest_memo_path(memo_dir).exists()  # written once, at the flush
+    cache.flush_digest_memos()
+    assert cache.digest_memo_path(memo_dir).is_file()
 
     def new_process():
+        cache.flush_digest_memos()  # what the exit of the previous process does
         cache._FILE_DIGESTS.clear()
         cache._DIGEST_MEMOS.clear()
         cache.use_digest_memo(memo_dir)
@@ -111,12 +114,25 @@ def test_file_digests_persist_across_processes_while_the_files_are_unchanged(tmp
     cache.digest_memo_path(memo_dir).write_text("[1, 2")
     new_process()
     assert cache.hash_files(files) == h2 and len(reads) == 7
-    # a memo registered after the files were hashed gets them at the next hash_files
+    # a memo registered after the files were hashed gets them at the next flush
     other = tmp_path / "other-cache"
     cache.use_digest_memo(other)
     cache.hash_files(files[:1])
+    cache.flush_digest_memos()
     assert json.loads(cache.digest_memo_path(other).read_text()).keys() == {os.fspath(f) for f in files}
+    # a deleted file leaves the memo at the next write
+    files[2].unlink()
+    cache._DIGEST_MEMOS[cache.digest_memo_path(other)] = True
+    cache.flush_digest_memos()
+    assert json.loads(cache.digest_memo_path(other).read_text()).keys() == {os.fspath(f) for f in files[:2]}
+    files[2].write_bytes(b"image 2")
+    # a released memo gets nothing more
+    before = cache.digest_memo_path(other).read_text()
+    cache.release_digest_memo(other)
+    cache.hash_files(files)
+    cache.flush_digest_memos()
+    assert cache.digest_memo_path(other).read_text() == before
     # without a registered memo nothing persists
     cache._FILE_DIGESTS.clear()
     cache._DIGEST_MEMOS.clear()
-    assert cache.hash_files(files) == h2 and len(reads) == 10
+    assert cache.hash_files(files) == h2 and len(reads) == 11
