@@ -303,6 +303,15 @@ class OdometrySection:
     min_sigma_dir_deg: float = positive(1.0)       # lower bound of the direction sigma
     default_sigma_theta_deg: float = positive(1.0)  # heading-change sigma when the reference set calibrates nothing
     default_sigma_dir_deg: float = positive(30.0)  # direction sigma when the reference set calibrates nothing
+    metric_step: bool = False            # metric step length from the floor plane (camera height and pitch calibrated on the references)
+    floor_min_tan_down: float = between(0.25, 0, 10, lo_open=True)  # floor matches lie at least this far below the optical axis in both frames ((v - cy) / f; 0.25: 14 deg, row 107 of 144)
+    floor_threshold_px: float = positive(1.5)  # inlier threshold of the floor-plane fit (pixels at 256x144)
+    floor_min_inliers: int = at_least(2, 8)  # fewer floor inliers: the step has no metric length
+    pitch_min_deg: float = between(-4.0, -30, 30)  # camera pitch grid of the scale calibration (degrees, positive: looking down)
+    pitch_max_deg: float = between(6.0, -30, 30)   # (upper end)
+    pitch_step_deg: float = between(1.0, 0, 30, lo_open=True)  # (grid step)
+    min_sigma_xy_m: float = positive(0.005)  # lower bound of the metric step's sigma (per axis)
+    default_sigma_xy_m: float = positive(0.1)  # metric step sigma when the reference set calibrates nothing
 
 
 @dataclass(frozen=True)
@@ -417,6 +426,10 @@ def _validate_odometry(cfg, path) -> None:
     """The rules across keys of the odometry config (each key's own rule is on its field;
     its [camera] and [local_features] obey verify's)."""
     _validate_verify(VerifyConfig(camera=cfg.camera, local_features=cfg.local_features), path)
+    o = cfg.odometry
+    if not o.pitch_min_deg <= o.pitch_max_deg:
+        raise ConfigError(f"{path}: key 'odometry.pitch_min_deg/pitch_max_deg' must satisfy pitch_min_deg <= "
+                          "pitch_max_deg")
 
 
 def config_class(tracker: str):

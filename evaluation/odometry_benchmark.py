@@ -10,7 +10,12 @@ is estimated and compared with q's labels:
 * share of steps full / rotation-only / empty (and why);
 * coverage of the 68 % and 95 % intervals (|err| <= sigma, <= 1.96 sigma);
 * time per frame pair with the local features already in memory, and SIFT extraction time
-  per image measured separately (on a sample of images, not cached).
+  per image measured separately (on a sample of images, not cached);
+* with ``metric_step = true`` in the config: the metric step (floor plane) against the
+  labelled displacement: share of steps with one (floor / standing), the length and
+  per-axis errors (m), the coverage of its sigma, against the error of a constant step
+  (the reference videos' median labelled step) and of the previous labelled step (an
+  oracle of the local speed).
 
     python evaluation/odometry_benchmark.py --data /work/shared/egocart
 """
@@ -32,7 +37,7 @@ from carttrack.angles import wrap_rad
 from carttrack.cache import atomic_write_text, default_cache_dir
 from carttrack.data import load_dataset
 from carttrack.geometry.local_features import SiftExtractor
-from carttrack.geometry.odometry import EMPTY, FULL, REASONS, ROTATION, VisualOdometry
+from carttrack.geometry.odometry import EMPTY, FULL, REASONS, ROTATION, S_FLOOR, S_STANDING, SCALE_REASONS, VisualOdometry
 
 MIN_STEP_M = 0.1
 
@@ -86,6 +91,39 @@ def fold_metrics(st, v, max_dt_s, max_rate_deg_per_s):
         lab_rate_over=float(np.mean(np.abs(dth_lab[idx][within]) > np.radians(max_rate_deg_per_s) * st.dt_s[idx][within]))
         if within.any() else np.nan,
     )
+
+
+def metric_metrics(st, v, ref):
+    """The metric step against the labels (steps 1..N-1 within the time-gap limit)."""
+    dp = np.diff(v.pos_m, axis=0)
+    h0 = v.heading_rad[:-1]
+    lab = np.column_stack([np.cos(h0) * dp[:, 0] + np.sin(h0) * dp[:, 1], -np.sin(h0) * dp[:, 0] + np.cos(h0) * dp[:, 1]])
+    lab_len = np.hypot(lab[:, 0], lab[:, 1])
+    idx = np.arange(1, len(v))
+    sr = st.scale_reason[idx]
+    has = np.isfinite(st.dpos_m[idx, 0])
+    floor, standing = sr == S_FLOOR, sr == S_STANDING
+    est = st.dpos_m[idx]
+    err_len = np.abs(np.hypot(est[:, 0], est[:, 1]) - lab_len)
+    err_ax = np.abs(est - lab)
+    z = err_ax / st.sigma_xy_m[idx][:, None]
+    ref_steps = np.concatenate([np.linalg.norm(np.diff(r.pos_m, axis=0), axis=1) for r in ref])
+    const = float(np.median(ref_steps))
+    within = st.dt_s[idx] <= 1.5
+    prev = np.abs(lab_len[1:] - lab_len[:-1])
+    return dict(steps=len(idx), floor=float(floor.mean()), standing=float(standing.mean()), has=float(has.mean()),
+                reasons={SCALE_REASONS[r]: int(np.sum(sr == r)) for r in np.unique(sr)},
+                raw=dict(len_floor=err_len[floor], len_stand=err_len[standing], fwd=err_ax[floor, 0],
+                         lat=err_ax[floor, 1], z=z[has].reshape(-1),
+                         const_all=np.abs(lab_len[within] - const), const_floor=np.abs(lab_len[floor] - const),
+                         prev=prev[within[1:]], lab_floor=lab_len[floor]))
+
+
+def mstats(e):
+    e = np.asarray(e, float)
+    if not len(e):
+        return "—"
+    return f"{np.median(e):.3f} / {np.percentile(e, 95):.3f} / {e.mean():.3f}"
 
 
 def pooled(folds):
@@ -157,6 +195,12 @@ def main(argv=None) -> int:
                  sig=(np.degrees(cal.theta.sigma[0]), np.degrees(cal.theta.sigma[-1]),
                       np.degrees(cal.theta_rotation.sigma[0]), np.degrees(cal.dir.sigma[0]),
                       np.degrees(cal.dir.sigma[-1])))
+        if vo.cfg.odometry.metric_step:
+            m["metric"] = metric_metrics(st, q, ref)
+            m["floor_ms"] = 1000 * (vo.timing["floor_s"] - before.get("floor_s", 0)) / max(1, pairs)
+            sc = cal.scale
+            m["scale"] = (sc.height_m, np.degrees(sc.pitch_rad), sc.xy.sigma[0], sc.xy.sigma[-1], sc.standing.sigma[0]) \
+                if sc is not None else None
         folds.append(m)
         print(f"video {q.video_id}: dtheta mean {m['th']['mean']:.3f} median {m['th']['median']:.3f} "
               f"p95 {m['th']['p95']:.3f} deg; dir median {m['dir']['median']:.2f} deg; "
@@ -214,6 +258,38 @@ def main(argv=None) -> int:
         out.append(f"| {m['video']} | {m['focal']:.1f} | {m['signs'][0]:+d} / {m['signs'][1]:+d} | "
                    f"{s[0]:.3g} → {s[1]:.3g} | {s[2]:.3g} | {s[3]:.3g} → {s[4]:.3g} | {m['cam_s']:.1f} | {m['cal_s']:.1f} | "
                    f"{m['ms_per_step']:.2f} | {m['cpu_ms_per_step']:.2f} | {m['match_ms']:.2f} | {m['geom_ms']:.2f} | {pct(m['lab_rate_over'])} |")
+    if vo.cfg.odometry.metric_step:
+        out.append("\n## Metric step (floor plane) vs the labelled displacement\n")
+        out.append("Errors in m as median / p95 / mean. *floor*: steps with a floor-plane fit; *standing*: "
+                   "static-flow steps (zero displacement). Baselines on the same video: a constant step (the "
+                   "reference videos' median labelled step) on all steps within the gap limit and on the floor "
+                   "steps, and the previous labelled step (an oracle of the local speed).\n")
+        out.append("| video | floor % | standing % | none % | length err, floor | forward err | lateral err | "
+                   "length err, standing | cov 68 / 95 % (per axis) | const step, all | const step, floor steps | "
+                   "previous labelled step | height m / pitch ° | sigma m (many → few inliers) / standing | floor ms |")
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        cat = lambda k: np.concatenate([f["metric"]["raw"][k] for f in folds])  # noqa: E731
+        for m in folds + [None]:
+            if m is None:
+                mm = dict(floor=np.mean(np.concatenate([np.full(f["metric"]["steps"], f["metric"]["floor"]) for f in folds])),
+                          standing=np.mean(np.concatenate([np.full(f["metric"]["steps"], f["metric"]["standing"]) for f in folds])),
+                          has=np.mean(np.concatenate([np.full(f["metric"]["steps"], f["metric"]["has"]) for f in folds])),
+                          raw={k: cat(k) for k in folds[0]["metric"]["raw"]})
+                name, scale, fms = "pooled", "", np.mean([f["floor_ms"] for f in folds])
+            else:
+                mm, name, fms = m["metric"], m["video"], m["floor_ms"]
+                sc = m["scale"]
+                scale = f"{sc[0]:.3f} / {sc[1]:+.1f}" if sc else "—"
+            r = mm["raw"]
+            z = r["z"]
+            sig = "" if m is None or not m["scale"] else f"{m['scale'][2]:.3f} → {m['scale'][3]:.3f} / {m['scale'][4]:.3f}"
+            out.append(f"| {name} | {pct(mm['floor'])} | {pct(mm['standing'])} | {pct(1 - mm['has'])} | "
+                       f"{mstats(r['len_floor'])} | {mstats(r['fwd'])} | {mstats(r['lat'])} | {mstats(r['len_stand'])} | "
+                       f"{pct(np.mean(z <= 1)) if len(z) else '—'} / {pct(np.mean(z <= 1.96)) if len(z) else '—'} | "
+                       f"{mstats(r['const_all'])} | {mstats(r['const_floor'])} | {mstats(r['prev'])} | {scale} | {sig} | {fms:.2f} |")
+        out.append("\nWhy steps have no metric length (pooled counts): " + ", ".join(
+            f"{k} {sum(f['metric']['reasons'].get(k, 0) for f in folds)}"
+            for k in sorted({k for f in folds for k in f["metric"]["reasons"]})) + ".")
     ms = np.mean([m["ms_per_step"] for m in folds])
     cms = np.mean([m["cpu_ms_per_step"] for m in folds])
     out.append(f"\n- odometry time per frame pair, local features already in memory: **{ms:.2f} ms wall**, "

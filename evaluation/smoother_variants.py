@@ -14,6 +14,11 @@ Prints per video and pooled mean / median position error, mean orientation error
 frames' mean over the video's mean). With ``--out`` the per-frame errors, estimates and
 the labels are written to ``DIR/VARIANT-verify|noverify.npz`` for analysis.
 
+``--odometry NAME=odometry.KEY=VALUE`` (repeatable) runs every variant with each visual
+odometry config (TOML values over configs/odometry.toml; ``NAME=`` alone: the defaults),
+for the query and the calibration pairs alike; the rows are then named
+``VARIANT@NAME``. E.g. ``--odometry dir= --odometry metric=odometry.metric_step=true``.
+
 ``--oracle M`` (a diagnosis, not a method: it reads the query's labels) adds the row
 ``oracleM``: the defaults on measurements whose frames with a candidate within M metres
 of the label keep only the closest one (the others are left as they are), i.e. the
@@ -52,6 +57,7 @@ def variant_toml(spec: str, folder: Path) -> tuple[str, Path | None]:
         sections.setdefault(sec, []).append(f"{k} = {value.strip()}")
     text = "\n".join(f"[{s}]\n" + "\n".join(v) for s, v in sections.items()) + "\n"
     tomllib.loads(text)
+    folder.mkdir(parents=True, exist_ok=True)
     p = folder / f"{name}.toml"
     p.write_text(text)
     return name, p
@@ -102,6 +108,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--oracle", type=float, default=None, metavar="M")
+    ap.add_argument("--odometry", action="append", default=[], metavar="NAME=odometry.KEY=VALUE",
+                    help="visual odometry config variants (each row runs with each; default: the defaults only)")
     ap.add_argument("--standing", type=float, action="append", default=[], metavar="M",
                     help="also run every variant with the visual odometry's standing steps as a measured zero "
                          "displacement of std M (query and calibration pairs)")
@@ -113,48 +121,52 @@ def main(argv=None) -> int:
     videos = [int(v) for v in a.videos.split(",")]
     modes = [m == "on" for m in a.verify.split(",")]
     geometry = make_geometry(cache, None, False, a.seed) if any(modes) else None
-    vo = make_odometry(cache, None, False, a.seed)
+    odometries = [(name, make_odometry(cache, path, False, a.seed))
+                  for name, path in (variant_toml(s, tmp / "odometry") for s in a.odometry)] if a.odometry \
+        else [("", make_odometry(cache, None, False, a.seed))]
     folds = FoldLocalizer(cache, 10, a.seed)
     rows: dict[tuple[str, bool], list[dict]] = {}
     t_start = time.time()
     print(f"load {os.getloadavg()[0]:.1f}", flush=True)
     for video, refs in lovo_folds(ds, videos):
-        vq = vo.estimate(video, refs)
         base = folds.localize("cnn", video, refs).measurements
-        for verified in modes:
-            meas = geometry.verify(base, video, refs) if verified else base
-            meas = replace(meas, odometry=vq)
-            ctx = store_context("cnn", refs, cache, 10, a.seed, geometry=geometry if verified else None,
-                                odometry=vo)
-            runs = [(name, path, meas, ctx) for name, path in variants]
-            for sm in a.standing:
-                cal = [(replace(m, odometry=standing_zero(m.odometry, vo.steps(v, [r for r in refs if r.video_id != v.video_id]), sm)), v)
-                       for m, v in ctx.calibration]
-                sctx = replace(ctx, calibration=cal)
-                sq = replace(meas, odometry=standing_zero(vq, vo.steps(video, refs), sm))
-                runs += [(f"{name}+stand{sm:g}", path, sq, sctx) for name, path in variants]
-            if a.oracle is not None:
-                runs.append((f"oracle{a.oracle:g}", None, oracle_association(meas, video, a.oracle), ctx))
-            for name, path, meas_v, ctx_v in runs:
-                c = replace(ctx_v)
-                c.config_path = path
-                t0 = time.perf_counter()
-                try:
-                    traj = make_tracker(a.tracker, c).track(meas_v)
-                except RuntimeError as e:  # a variant that fails (gtsam) is reported, the others go on
-                    print(f"video {video.video_id} {name}: failed: {str(e).strip().splitlines()[0]}", flush=True)
-                    continue
-                secs = time.perf_counter() - t0
-                pe, oe = frame_errors(traj, video)
-                r = dict(video=video.video_id, pe=pe, oe=oe, est_pos_m=traj.pos_m, est_heading_rad=traj.heading_rad,
-                         gt_pos_m=video.pos_m, gt_heading_rad=video.heading_rad,
-                         start=str((traj.extra or {}).get("start", "")))
-                rows.setdefault((name, verified), []).append(r)
-                big = pe > 2.0
-                e = np.r_[pe[:ENDS], pe[-ENDS:]].mean() / pe.mean()
-                print(f"video {video.video_id} {'verify' if verified else 'noverify'} {name:>20}: {pe.mean():.3f} m "
-                      f"max {pe.max():.2f} {oe.mean():.2f} deg >2m {big.mean():.2%} (share {pe[big].sum() / pe.sum():.1%}) "
-                      f"ends {e:.2f} start {r['start']} [{secs:.0f} s]", flush=True)
+        for oname, vo in odometries:
+            vq = vo.estimate(video, refs)
+            tag = f"@{oname}" if a.odometry else ""
+            for verified in modes:
+                meas = geometry.verify(base, video, refs) if verified else base
+                meas = replace(meas, odometry=vq)
+                ctx = store_context("cnn", refs, cache, 10, a.seed, geometry=geometry if verified else None,
+                                    odometry=vo)
+                runs = [(name + tag, path, meas, ctx) for name, path in variants]
+                for sm in a.standing:
+                    cal = [(replace(m, odometry=standing_zero(m.odometry, vo.steps(v, [r for r in refs if r.video_id != v.video_id]), sm)), v)
+                           for m, v in ctx.calibration]
+                    sctx = replace(ctx, calibration=cal)
+                    sq = replace(meas, odometry=standing_zero(vq, vo.steps(video, refs), sm))
+                    runs += [(f"{name}+stand{sm:g}{tag}", path, sq, sctx) for name, path in variants]
+                if a.oracle is not None:
+                    runs.append((f"oracle{a.oracle:g}{tag}", None, oracle_association(meas, video, a.oracle), ctx))
+                for name, path, meas_v, ctx_v in runs:
+                    c = replace(ctx_v)
+                    c.config_path = path
+                    t0 = time.perf_counter()
+                    try:
+                        traj = make_tracker(a.tracker, c).track(meas_v)
+                    except RuntimeError as e:  # a variant that fails (gtsam) is reported, the others go on
+                        print(f"video {video.video_id} {name}: failed: {str(e).strip().splitlines()[0]}", flush=True)
+                        continue
+                    secs = time.perf_counter() - t0
+                    pe, oe = frame_errors(traj, video)
+                    r = dict(video=video.video_id, pe=pe, oe=oe, est_pos_m=traj.pos_m, est_heading_rad=traj.heading_rad,
+                             gt_pos_m=video.pos_m, gt_heading_rad=video.heading_rad,
+                             start=str((traj.extra or {}).get("start", "")))
+                    rows.setdefault((name, verified), []).append(r)
+                    big = pe > 2.0
+                    e = np.r_[pe[:ENDS], pe[-ENDS:]].mean() / pe.mean()
+                    print(f"video {video.video_id} {'verify' if verified else 'noverify'} {name:>20}: {pe.mean():.3f} m "
+                          f"max {pe.max():.2f} {oe.mean():.2f} deg >2m {big.mean():.2%} (share {pe[big].sum() / pe.sum():.1%}) "
+                          f"ends {e:.2f} start {r['start']} [{secs:.0f} s]", flush=True)
     print(f"wall {time.time() - t_start:.0f} s, load {os.getloadavg()[0]:.1f}")
     for (name, verified), rs in rows.items():
         print(summary(rs, f"{name} {'verify' if verified else 'noverify'}"))

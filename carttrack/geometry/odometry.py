@@ -23,6 +23,27 @@ Each step is one of (``StepKind``):
   (``dt > max_dt_s``), too few matches or inliers, a failed RANSAC, an implausible
   turn (``|dtheta| > max_turn_rate_deg_per_s * dt``). Step 0 is always empty.
 
+Metric step (``[odometry] metric_step = true``): the floor fills the lower part of the
+frames and the camera rides at a fixed height, so matches at least ``floor_min_tan_down``
+(``(v - cy) / f``) below the optical axis in both frames are taken as floor points, related
+by the plane-induced homography ``R + u n^T`` (``u = t / h``: the translation over the
+camera's height ``h``, ``n`` the floor normal in the camera frame, from the camera's
+pitch). With the rotation the essential matrix measured (its heading change, about the
+floor normal) the only unknown is ``u``, two numbers in the floor plane, linear in the
+derotated parallax of the floor points (:func:`floor_displacement`: exhaustive one-point
+hypotheses, the one with the most inliers within ``floor_threshold_px``, least squares
+on its inliers). ``h`` (least squares of the labelled step lengths against ``|u|``) and
+the pitch (a grid, the one with the smallest median length error) are calibrated on the
+reference videos' labelled steps (:meth:`VisualOdometry.calibration`). Where fewer than
+``floor_min_inliers`` floor points agree the step has no metric length (reason in
+``SCALE_REASONS``) and the trackers fall back to the motion model's speed; a standing
+step (static flow) is a metric zero displacement. The sigma of a metric step (per axis)
+is the ``coverage`` quantile of the reference steps' per-axis error, binned by
+``1 / sqrt(floor inliers)``; that of a standing step is the quantile of the labelled
+displacement on the reference steps called standing.
+(``cv2.findHomography`` + ``cv2.decomposeHomographyMat`` on the same floor matches, eight
+free parameters instead of two, was measured and is worse: evaluation/results_odometry_scale.md.)
+
 The standard deviations are calibrated on the labelled reference videos (never on the
 query). On EgoCart the error of a full step does not depend on its inlier count but
 grows with how sideways the measured direction is (``|sin dir_rad|``): a turn seen with
@@ -46,6 +67,7 @@ import functools
 import hashlib
 import json
 import logging
+import math
 import time
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, fields
@@ -73,7 +95,11 @@ R_FULL, R_STATIC, R_NO_PARALLAX, R_FIRST, R_GAP, R_FEW_MATCHES, R_FEW_INLIERS, R
 REASONS = {R_FULL: "full", R_STATIC: "standing", R_NO_PARALLAX: "no parallax", R_FIRST: "first frame",
            R_GAP: "time gap", R_FEW_MATCHES: "too few matches", R_FEW_INLIERS: "too few inliers",
            R_RANSAC: "RANSAC failed", R_TURN: "implausible turn"}
-CALIBRATION_VERSION = 2
+# why a step has (or has no) metric displacement
+S_FLOOR, S_STANDING, S_FEW_FLOOR, S_NO_STEP, S_OFF, S_UNCALIBRATED = range(6)
+SCALE_REASONS = {S_FLOOR: "floor plane", S_STANDING: "standing (zero)", S_FEW_FLOOR: "too few floor inliers",
+                 S_NO_STEP: "empty step", S_OFF: "metric step off", S_UNCALIBRATED: "scale not calibrated"}
+CALIBRATION_VERSION = 3
 MIN_CALIBRATION_SAMPLES = 20
 
 
@@ -122,23 +148,127 @@ def fit_sigma(abs_err: np.ndarray, covariate: np.ndarray, bins: int, coverage: f
 
 
 @dataclass(frozen=True)
+class ScaleCalibration:
+    """The metric step's calibration: the camera's height above the floor (m) and pitch
+    (rad, positive: looking down), the sigma (m, per axis) of a floor step vs
+    ``1 / sqrt(floor inliers)`` and of a standing step (constant)."""
+
+    height_m: float
+    pitch_rad: float
+    xy: SigmaModel
+    standing: SigmaModel
+
+
+@dataclass(frozen=True)
 class OdometryCalibration:
     """``theta``: heading-change sigma of a full step vs ``|sin dir|``; ``theta_rotation``:
-    of a rotation-only step (constant); ``dir``: direction sigma vs ``|sin dir|``."""
+    of a rotation-only step (constant); ``dir``: direction sigma vs ``|sin dir|``;
+    ``scale``: the metric step's (None: no metric step)."""
 
     theta: SigmaModel
     theta_rotation: SigmaModel
     dir: SigmaModel
     info: dict
+    scale: ScaleCalibration | None = None
 
     def to_json(self) -> str:
-        return json.dumps({"theta": asdict(self.theta), "theta_rotation": asdict(self.theta_rotation),
-                           "dir": asdict(self.dir), "info": self.info}, indent=1)
+        d = {"theta": asdict(self.theta), "theta_rotation": asdict(self.theta_rotation), "dir": asdict(self.dir),
+             "info": self.info}
+        if self.scale is not None:
+            d["scale"] = asdict(self.scale)
+        return json.dumps(d, indent=1)
 
     @classmethod
     def from_json(cls, text: str) -> "OdometryCalibration":
         d = json.loads(text)
-        return cls(SigmaModel(**d["theta"]), SigmaModel(**d["theta_rotation"]), SigmaModel(**d["dir"]), d["info"])
+        sc = d.get("scale")
+        scale = None if sc is None else ScaleCalibration(float(sc["height_m"]), float(sc["pitch_rad"]),
+                                                         SigmaModel(**sc["xy"]), SigmaModel(**sc["standing"]))
+        return cls(SigmaModel(**d["theta"]), SigmaModel(**d["theta_rotation"]), SigmaModel(**d["dir"]), d["info"],
+                   scale)
+
+
+def floor_basis(pitch_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In the camera frame (x right, y down, z forward) of a camera pitched down by
+    ``pitch_rad`` (no roll): the floor normal pointing down ``n``, the cart's forward
+    axis ``fwd`` and its right axis ``right`` (unit vectors, orthonormal)."""
+    c, s = float(np.cos(pitch_rad)), float(np.sin(pitch_rad))
+    return np.array([0.0, c, s]), np.array([0.0, -s, c]), np.array([1.0, 0.0, 0.0])
+
+
+def floor_displacement(rays_r: np.ndarray, rays_q: np.ndarray, raw_yaw_rad: float, pitch_rad: float,
+                       threshold: float, min_tan_down: float) -> tuple[float, float, int]:
+    """The camera's displacement over its height above the floor between two views from
+    matched rays ``(m, 3)`` (normalised image coordinates, ``K^-1 [u, v, 1]``) of the
+    earlier (r) and later (q) view: ``(forward, right, inliers)``, forward and right
+    along :func:`floor_basis` of the earlier camera (multiply by the height for metres);
+    ``(nan, nan, inliers)`` with fewer than two inliers.
+
+    The floor points (at least ``min_tan_down`` below the optical axis in both views: the
+    same points at every pitch, so that pitches compare on one set) obey
+    ``x_q ~ R x_r + (n . x_r) u`` with ``R`` the rotation by ``-raw_yaw_rad`` about the
+    floor normal ``n`` (the camera's yaw as :func:`~carttrack.geometry.camera.raw_yaw_rad`
+    measures it, ``X_q = R X_r + t``) and ``u = t / h`` in the floor plane (two unknowns);
+    each point gives two equations linear in ``u``. Every point's own solution is a
+    hypothesis; the one with the most points within ``threshold`` (normalised units:
+    pixels over the focal length) wins, then least squares on its inliers, twice. The
+    camera centre of q in r's frame is ``-R^T u``."""
+    import cv2
+    n, fwd, right = floor_basis(pitch_rad)
+    xr = np.asarray(rays_r, float)
+    xq = np.asarray(rays_q, float)
+    floor = (xr[:, 1] > min_tan_down) & (xq[:, 1] > min_tan_down)
+    w = xr @ n
+    floor &= w > 1e-3  # below the horizon of the pitched camera
+    if floor.sum() < 2:
+        return math.nan, math.nan, int(floor.sum())
+    xr, xq, w = xr[floor], xq[floor], w[floor]
+    R, _ = cv2.Rodrigues(-float(raw_yaw_rad) * n)
+    p = xr @ R.T
+    U = np.column_stack([fwd, right])  # u = U @ c
+    # w (xq_x u_z - u_x) = p_x - xq_x p_z,  w (xq_y u_z - u_y) = p_y - xq_y p_z
+    A = np.empty((len(xr), 2, 2))
+    A[:, 0, :] = w[:, None] * (xq[:, 0:1] * U[2][None, :] - U[0][None, :])
+    A[:, 1, :] = w[:, None] * (xq[:, 1:2] * U[2][None, :] - U[1][None, :])
+    b = np.stack([p[:, 0] - xq[:, 0] * p[:, 2], p[:, 1] - xq[:, 1] * p[:, 2]], axis=1)
+    solvable = np.abs(np.linalg.det(A)) > 1e-12
+    if not solvable.any():
+        return math.nan, math.nan, 0
+    hyp = np.linalg.solve(A[solvable], b[solvable][..., None])[..., 0]  # (h, 2)
+
+    def residual(c):  # (..., m): the reprojection error in normalised units
+        c = np.atleast_2d(c)
+        e = np.einsum("mij,hj->hmi", A, c) - b[None]
+        den = np.abs(p[:, 2][None, :] + w[None, :] * (c @ U[2])[:, None])
+        return np.linalg.norm(e, axis=2) / np.maximum(den, 1e-9)
+
+    inl = residual(hyp) < threshold
+    inl = inl[int(np.argmax(inl.sum(axis=1)))]
+    c = hyp[0]
+    for _ in range(2):
+        if inl.sum() < 2:
+            return math.nan, math.nan, int(inl.sum())
+        c = np.linalg.lstsq(A[inl].reshape(-1, 2), b[inl].reshape(-1), rcond=None)[0]
+        inl = residual(c)[0] < threshold
+    centre = -R.T @ (U @ c)
+    return float(centre @ fwd), float(centre @ right), int(inl.sum())
+
+
+def trimmed_height(raw_len: np.ndarray, lab_len: np.ndarray, rounds: int = 3) -> float:
+    """Least squares of ``lab_len = h * raw_len`` (through the origin), refitted without
+    the steps whose residual exceeds 3 times the median absolute residual (a failed
+    fit, a mislabelled step), ``rounds`` times. NaN without samples."""
+    x = np.asarray(raw_len, float)
+    y = np.asarray(lab_len, float)
+    keep = np.isfinite(x) & np.isfinite(y)
+    h = math.nan
+    for _ in range(rounds):
+        if keep.sum() < 2 or np.sum(x[keep] ** 2) <= 0:
+            return h
+        h = float(np.sum(x[keep] * y[keep]) / np.sum(x[keep] ** 2))
+        r = np.abs(h * x - y)
+        keep = np.isfinite(r) & (r <= 3.0 * max(float(np.median(r[np.isfinite(r)])), 1e-3))
+    return h
 
 
 def sideways(dir_rad) -> np.ndarray:
@@ -159,24 +289,30 @@ class OdometrySteps:
     dir_rad: np.ndarray       # NaN unless full
     sigma_theta_rad: np.ndarray
     sigma_dir_rad: np.ndarray
+    dpos_m: np.ndarray        # (N, 2) metric displacement (forward, left); NaN without a metric step
+    sigma_xy_m: np.ndarray    # its sigma per axis; NaN without
+    floor_inliers: np.ndarray  # inliers of the floor-plane fit (0 where not fitted)
+    scale_reason: np.ndarray  # S_* codes: why the step has (no) metric displacement
 
     def __len__(self) -> int:
         return len(self.kind)
 
     def odometry(self, source: str = "visual") -> Odometry:
-        n = len(self)
-        return Odometry(self.dtheta_rad, self.sigma_theta_rad, np.full((n, 2), np.nan), np.full(n, np.nan),
+        return Odometry(self.dtheta_rad, self.sigma_theta_rad, self.dpos_m, self.sigma_xy_m,
                         self.dir_rad, self.sigma_dir_rad, source)
 
     def summary(self) -> str:
         k = Counter(self.kind.tolist())
         r = Counter(self.reason[self.kind == EMPTY].tolist())
         why = ", ".join(f"{REASONS[c]} {m}" for c, m in sorted(r.items()))
+        sc = Counter(self.scale_reason.tolist())
+        metric = ", ".join(f"{SCALE_REASONS[c]} {m}" for c, m in sorted(sc.items()))
         return (f"{len(self)} steps: {k.get(FULL, 0)} full, {k.get(ROTATION, 0)} rotation-only "
-                f"({int(np.sum(self.reason == R_STATIC))} standing), {k.get(EMPTY, 0)} empty ({why})")
+                f"({int(np.sum(self.reason == R_STATIC))} standing), {k.get(EMPTY, 0)} empty ({why}); "
+                f"metric: {metric}")
 
 
-STEPS_VERSION = 1  # of the steps' cache entries (cache_dir/odometry/steps)
+STEPS_VERSION = 2  # of the steps' cache entries (cache_dir/odometry/steps)
 
 
 @functools.lru_cache(maxsize=1)
@@ -248,10 +384,15 @@ class VisualOdometry:
         return self._cameras[key]
 
     # -- the steps ------------------------------------------------------------------
-    def raw_steps(self, fs: LocalFeatureSet, t_s: np.ndarray, pairs: np.ndarray, camera: PinholeCamera):
+    def raw_steps(self, fs: LocalFeatureSet, t_s: np.ndarray, pairs: np.ndarray, camera: PinholeCamera,
+                  floor_pitches_rad=()):
         """Two-view geometry of the frame pairs ``pairs`` (m, 2) (earlier, later) of one
-        video: matches, inliers, status, raw yaw and bearing, and the time step."""
+        video: matches, inliers, status, raw yaw and bearing, the time step, and for each
+        pitch of ``floor_pitches_rad`` (P of them) the floor displacement over the camera
+        height (m, P, 2: forward, left; NaN where not fitted) and its inliers (m, P): of
+        the moving and no-parallax pairs, see :func:`floor_displacement`."""
         sec = self.pair_section
+        o = self.cfg.odometry
         pairs = np.asarray(pairs, int).reshape(-1, 2)
         m = len(pairs)
         matches = np.zeros(m, np.int32)
@@ -259,6 +400,11 @@ class VisualOdometry:
         status = np.full(m, FEW_MATCHES, np.int8)
         yaw = np.zeros(m)
         bear = np.zeros(m)
+        pitches = [float(x) for x in floor_pitches_rad]
+        floor = np.full((m, len(pitches), 2), np.nan)
+        floor_inl = np.zeros((m, len(pitches)), np.int32)
+        Ki = camera.inverse_matrix
+        thr = o.floor_threshold_px / camera.focal_px
         rs: dict[int, np.ndarray] = {}  # RootSIFT of the frames of the current pair
         # one BLAS thread: a 300 x 300 product gains nothing from threads and loses up to 30x on busy cores
         with one_blas_thread():
@@ -277,9 +423,18 @@ class VisualOdometry:
                 self.timing["pairs"] += 1
                 matches[j], inliers[j], status[j] = g.matches, g.inliers, g.status
                 yaw[j], bear[j] = g.raw_yaw_rad, g.raw_bearing_rad
+                if pitches and g.status in (OK, NO_PARALLAX):
+                    t2 = time.perf_counter()
+                    rr = np.column_stack([ka[ir], np.ones(len(ir))]) @ Ki.T
+                    rq = np.column_stack([kb[iq], np.ones(len(iq))]) @ Ki.T
+                    for k, pitch in enumerate(pitches):
+                        f, r, ni = floor_displacement(rr, rq, g.raw_yaw_rad, pitch, thr, o.floor_min_tan_down)
+                        floor[j, k] = f, camera.lateral_sign * r
+                        floor_inl[j, k] = ni
+                    self.timing["floor_s"] += time.perf_counter() - t2
         t = np.asarray(t_s, float)
         dt = t[pairs[:, 1]] - t[pairs[:, 0]] if m else np.zeros(0)
-        return matches, inliers, status, yaw, bear, dt
+        return matches, inliers, status, yaw, bear, dt, floor, floor_inl
 
     def classify(self, matches, inliers, status, dtheta, dt):
         """Kind and reason of each step (arrays)."""
@@ -309,12 +464,41 @@ class VisualOdometry:
                 kind[j], reason[j] = ROTATION, (R_STATIC if status[j] == STATIC else R_NO_PARALLAX)
         return kind, reason
 
-    def _evaluate(self, fs: LocalFeatureSet, t_s, pairs, camera: PinholeCamera):
-        matches, inliers, status, yaw, bear, dt = self.raw_steps(fs, t_s, pairs, camera)
+    def _evaluate(self, fs: LocalFeatureSet, t_s, pairs, camera: PinholeCamera, floor_pitches_rad=()):
+        matches, inliers, status, yaw, bear, dt, floor, floor_inl = self.raw_steps(fs, t_s, pairs, camera,
+                                                                                  floor_pitches_rad)
         dtheta = wrap_rad(camera.heading_change_rad(yaw))
         direction = wrap_rad(camera.lateral_sign * bear)
         kind, reason = self.classify(matches, inliers, status, dtheta, dt)
-        return matches, inliers, dt, kind, reason, dtheta, direction
+        return matches, inliers, dt, kind, reason, dtheta, direction, floor, floor_inl
+
+    def pitch_grid_rad(self) -> np.ndarray:
+        """The pitches the scale calibration tries (``pitch_min_deg`` .. ``pitch_max_deg``)."""
+        o = self.cfg.odometry
+        k = int(math.floor((o.pitch_max_deg - o.pitch_min_deg) / o.pitch_step_deg + 1e-9))
+        return np.radians(o.pitch_min_deg + o.pitch_step_deg * np.arange(k + 1))
+
+    def metric_steps(self, kind, reason, floor, floor_inl, scale: "ScaleCalibration | None"):
+        """Per step the metric displacement (m, 2), its sigma and the scale reason, from the
+        floor fits ``floor`` (m, 2) / ``floor_inl`` (m,) at the calibrated pitch."""
+        o = self.cfg.odometry
+        m = len(kind)
+        dpos = np.full((m, 2), np.nan)
+        sig = np.full(m, np.nan)
+        why = np.full(m, S_OFF if not o.metric_step else S_UNCALIBRATED, np.int8)
+        if not o.metric_step or scale is None:
+            return dpos, sig, why
+        standing = (kind == ROTATION) & (reason == R_STATIC)
+        ok = (kind != EMPTY) & ~standing & (floor_inl >= o.floor_min_inliers) & np.isfinite(floor[:, 0])
+        why[:] = S_FEW_FLOOR
+        why[kind == EMPTY] = S_NO_STEP
+        why[standing] = S_STANDING
+        why[ok] = S_FLOOR
+        dpos[ok] = scale.height_m * floor[ok]
+        sig[ok] = scale.xy(1.0 / np.sqrt(np.maximum(floor_inl[ok], 1)))
+        dpos[standing] = 0.0
+        sig[standing] = scale.standing(0.0)
+        return dpos, sig, why
 
     # -- calibration ----------------------------------------------------------------
     def calibration(self, reference, camera: PinholeCamera | None = None) -> OdometryCalibration:
@@ -323,7 +507,8 @@ class VisualOdometry:
         o = self.cfg.odometry
         reference = [v for v in reference if v.labelled and len(v) >= 2]
         sets = [self.store.video_features(v) for v in reference]
-        key = stable_hash({"v": CALIBRATION_VERSION, "odometry": asdict(o), "features": self.store.extractor.params,
+        key = stable_hash({"v": CALIBRATION_VERSION, "code": _code_digest(), "odometry": asdict(o),
+                           "features": self.store.extractor.params,
                            "camera": [round(camera.focal_px, 6), list(camera.principal_px), camera.yaw_sign,
                                       camera.lateral_sign, list(camera.size_wh)],
                            "videos": [[int(v.video_id), stable_hash(list(v.names)),
@@ -350,13 +535,16 @@ class VisualOdometry:
         if len(cand) > o.calibration_steps:
             cand = [cand[i] for i in np.unique(np.linspace(0, len(cand) - 1, o.calibration_steps).astype(int))]
         th_err, th_cov, rot_err, dir_err, dir_cov = [], [], [], [], []
+        sc_kind, sc_reason, sc_floor, sc_inl, sc_lab = [], [], [], [], []
+        pitches = self.pitch_grid_rad() if o.metric_step else np.zeros(0)
         by_video: dict[int, list[int]] = defaultdict(list)
         for vi, a in cand:
             by_video[vi].append(a)
         for vi, starts in by_video.items():
             v = reference[vi]
             pairs = np.column_stack([starts, np.asarray(starts) + 1])
-            _, _, _, kind, _, dth, dirr = self._evaluate(sets[vi], v.t_s, pairs, camera)
+            _, _, _, kind, reason, dth, dirr, floor, floor_inl = self._evaluate(sets[vi], v.t_s, pairs, camera,
+                                                                                pitches)
             lab_dth = wrap_rad(v.heading_rad[pairs[:, 1]] - v.heading_rad[pairs[:, 0]])
             dp = v.pos_m[pairs[:, 1]] - v.pos_m[pairs[:, 0]]
             h0 = v.heading_rad[pairs[:, 0]]
@@ -371,6 +559,11 @@ class VisualOdometry:
             mv = f & (np.hypot(fwd, left) >= o.calibration_min_step_m)
             dir_err += np.abs(wrap_rad(dirr[mv] - lab_dir[mv])).tolist()
             dir_cov += sideways(dirr[mv]).tolist()
+            sc_kind.append(kind)
+            sc_reason.append(reason)
+            sc_floor.append(floor)
+            sc_inl.append(floor_inl)
+            sc_lab.append(np.column_stack([fwd, left]))
         fl_th, df_th = np.radians(o.min_sigma_theta_deg), np.radians(o.default_sigma_theta_deg)
         theta = fit_sigma(np.array(th_err), np.array(th_cov), o.calibration_bins, o.coverage, fl_th, df_th)
         theta_rot = fit_sigma(np.array(rot_err), np.zeros(len(rot_err)), 1, o.coverage, fl_th, df_th)
@@ -383,7 +576,12 @@ class VisualOdometry:
                 "dir_median_abs_err_deg": float(np.degrees(np.median(dir_err))) if dir_err else None,
                 "camera_focal_px": float(camera.focal_px), "yaw_sign": int(camera.yaw_sign),
                 "lateral_sign": int(camera.lateral_sign)}
-        cal = OdometryCalibration(theta, theta_rot, dirm, info)
+        scale = None
+        if o.metric_step and sc_kind:
+            scale, info["scale"] = self._calibrate_scale(
+                np.concatenate(sc_kind), np.concatenate(sc_reason), np.concatenate(sc_floor),
+                np.concatenate(sc_inl), np.concatenate(sc_lab), pitches)
+        cal = OdometryCalibration(theta, theta_rot, dirm, info, scale)
         log.info("odometry sigmas calibrated on videos %s (%d steps): theta %.3g-%.3g deg (full), %.3g deg "
                  "(rotation-only), dir %.3g-%.3g deg", info["videos"], len(cand), np.degrees(theta.sigma[0]),
                  np.degrees(theta.sigma[-1]), np.degrees(theta_rot.sigma[0]), np.degrees(dirm.sigma[0]),
@@ -392,6 +590,53 @@ class VisualOdometry:
             atomic_write_text(path, cal.to_json())
         self._calibrations[key] = cal
         return cal
+
+    def _calibrate_scale(self, kind, reason, floor, floor_inl, lab, pitches):
+        """The camera height and pitch, and the metric sigmas, from reference steps: per
+        pitch of the grid the height is the (trimmed) least squares of the labelled step
+        lengths against the floor fits' lengths, on the steps with a floor fit; the pitch
+        kept is the one with the smallest median length error. Returns the
+        :class:`ScaleCalibration` (None with fewer than ``MIN_CALIBRATION_SAMPLES`` floor
+        steps) and what it saw (for the calibration's info)."""
+        o = self.cfg.odometry
+        lab_len = np.hypot(lab[:, 0], lab[:, 1])
+        moving = (kind != EMPTY) & ~((kind == ROTATION) & (reason == R_STATIC))
+        fitted = moving[:, None] & (floor_inl >= o.floor_min_inliers) & np.isfinite(floor[..., 0])
+        common = fitted.all(axis=1)  # the pitches are compared on the same steps (a lower pitch sees less floor)
+        grid = []
+        for k, pitch in enumerate(pitches):
+            ok = fitted[:, k]
+            raw_len = np.hypot(floor[:, k, 0], floor[:, k, 1])
+            h = trimmed_height(raw_len[ok], lab_len[ok]) if ok.sum() >= MIN_CALIBRATION_SAMPLES else math.nan
+            err = (float(np.median(np.abs(h * raw_len[common] - lab_len[common])))
+                   if np.isfinite(h) and common.sum() >= MIN_CALIBRATION_SAMPLES else math.inf)
+            grid.append((err, k, h, int(ok.sum())))
+        info = {"pitch_grid_deg": [round(float(np.degrees(p)), 3) for p in pitches],
+                "height_m_per_pitch": [None if not np.isfinite(g[2]) else round(g[2], 4) for g in grid],
+                "median_len_err_m_per_pitch": [None if not np.isfinite(g[0]) else round(g[0], 4) for g in grid],
+                "floor_steps_per_pitch": [g[3] for g in grid], "common_steps": int(common.sum())}
+        finite = [g for g in grid if np.isfinite(g[0]) and g[2] > 0]
+        if not finite:
+            info["reason"] = "too few reference steps with a floor fit"
+            log.warning("odometry scale not calibrated: too few reference steps with a floor fit")
+            return None, info
+        err, k, h, count = min(finite)
+        ok = moving & (floor_inl[:, k] >= o.floor_min_inliers) & np.isfinite(floor[:, k, 0])
+        e = np.abs(h * floor[ok, k] - lab[ok])  # (n, 2) per axis
+        cov = np.repeat(1.0 / np.sqrt(np.maximum(floor_inl[ok, k], 1)), 2)
+        xy = fit_sigma(e.reshape(-1), cov, o.calibration_bins, o.coverage, o.min_sigma_xy_m, o.default_sigma_xy_m)
+        st = (kind == ROTATION) & (reason == R_STATIC)
+        standing = fit_sigma(np.abs(lab[st]).reshape(-1), np.zeros(2 * int(st.sum())), 1, o.coverage,
+                             o.min_sigma_xy_m, o.default_sigma_xy_m)
+        scale = ScaleCalibration(float(h), float(pitches[k]), xy, standing)
+        info.update({"height_m": float(h), "pitch_deg": float(np.degrees(pitches[k])), "floor_steps": int(ok.sum()),
+                     "moving_steps": int(moving.sum()), "standing_steps": int(st.sum()),
+                     "median_len_err_m": err, "sigma_xy_m": [float(x) for x in xy.sigma],
+                     "sigma_standing_m": float(standing.sigma[0])})
+        log.info("odometry scale calibrated: camera height %.3f m, pitch %.1f deg (median step-length error %.3f m "
+                 "on %d floor steps), sigma %.3g-%.3g m, standing %.3g m", h, np.degrees(pitches[k]), err,
+                 int(ok.sum()), xy.sigma[0], xy.sigma[-1], standing.sigma[0])
+        return scale, info
 
     # -- the query ------------------------------------------------------------------
     def steps(self, video, reference) -> OdometrySteps:
@@ -437,19 +682,27 @@ class VisualOdometry:
                        cal: "OdometryCalibration") -> OdometrySteps:
         n = len(video)
         pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)]) if n >= 2 else np.zeros((0, 2), int)
-        matches, inliers, dt, kind, reason, dth, dirr = self._evaluate(fs, np.asarray(video.t_s, float), pairs, camera)
+        pitch = [cal.scale.pitch_rad] if self.cfg.odometry.metric_step and cal.scale is not None else []
+        matches, inliers, dt, kind, reason, dth, dirr, floor, floor_inl = self._evaluate(
+            fs, np.asarray(video.t_s, float), pairs, camera, pitch)
+        floor = floor[:, 0] if pitch else np.full((len(kind), 2), np.nan)
+        floor_inl = floor_inl[:, 0] if pitch else np.zeros(len(kind), np.int32)
+        dpos, sig_xy, sreason = self.metric_steps(kind, reason, floor, floor_inl, cal.scale)
 
         def pad(a, fill, dtype=None):
             return np.concatenate([np.full(1, fill, dtype or np.asarray(a).dtype), a]) if n else np.zeros(0, dtype)
         kind, reason = pad(kind, EMPTY, np.int8), pad(reason, R_FIRST, np.int8)
         matches, inliers, dt = pad(matches, 0, np.int32), pad(inliers, 0, np.int32), pad(dt, np.nan, float)
         dth, dirr = pad(dth, np.nan, float), pad(dirr, np.nan, float)
+        dpos = np.concatenate([np.full((1, 2), np.nan), dpos]) if n else np.zeros((0, 2))
+        sig_xy, floor_inl = pad(sig_xy, np.nan, float), pad(floor_inl, 0, np.int32)
+        sreason = pad(sreason, S_NO_STEP, np.int8)
         has = kind != EMPTY
         full = kind == FULL
         out = OdometrySteps(kind, reason, matches, inliers, dt,
                             np.where(has, dth, np.nan), np.where(full, dirr, np.nan),
                             np.where(full, cal.theta(sideways(dirr)), np.where(has, cal.theta_rotation(0.0), np.nan)),
-                            np.where(full, cal.dir(sideways(dirr)), np.nan))
+                            np.where(full, cal.dir(sideways(dirr)), np.nan), dpos, sig_xy, floor_inl, sreason)
         return out
 
     def estimate(self, video, reference) -> Odometry:
