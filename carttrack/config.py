@@ -303,7 +303,7 @@ class OdometrySection:
     min_sigma_dir_deg: float = positive(1.0)       # lower bound of the direction sigma
     default_sigma_theta_deg: float = positive(1.0)  # heading-change sigma when the reference set calibrates nothing
     default_sigma_dir_deg: float = positive(30.0)  # direction sigma when the reference set calibrates nothing
-    metric_step: bool = False            # metric step length from the floor plane (camera height and pitch calibrated on the references)
+    metric_step: bool = True             # metric step length from the floor plane (camera height and pitch calibrated on the references)
     floor_min_tan_down: float = between(0.25, 0, 10, lo_open=True)  # floor matches lie at least this far below the optical axis in both frames ((v - cy) / f; 0.25: 14 deg, row 107 of 144)
     floor_threshold_px: float = positive(1.5)  # inlier threshold of the floor-plane fit (pixels at 256x144)
     floor_min_inliers: int = at_least(2, 8)  # fewer floor inliers: the step has no metric length

@@ -15,7 +15,8 @@ angles counter-clockwise, radians, wrapped to (-pi, pi]):
   ``sigma_theta_rad`` (N,) its standard deviation. NaN where unknown.
 * ``dpos_m`` (N, 2): metric displacement (forward, left) in metres;
   ``sigma_xy_m`` (N,) its isotropic standard deviation. NaN where unknown (visual
-  odometry has no scale and leaves it NaN).
+  odometry measures it where the floor is seen, :mod:`carttrack.geometry.odometry`, and
+  leaves it NaN elsewhere).
 * ``dir_rad`` (N,): direction of the displacement, ``atan2(left, forward)``
   (0 = straight ahead, pi = backwards), without its length; ``sigma_dir_rad`` (N,) its
   standard deviation. NaN where unknown (no parallax: a standing cart; a time gap).

@@ -23,7 +23,7 @@ Each step is one of (``StepKind``):
   (``dt > max_dt_s``), too few matches or inliers, a failed RANSAC, an implausible
   turn (``|dtheta| > max_turn_rate_deg_per_s * dt``). Step 0 is always empty.
 
-Metric step (``[odometry] metric_step = true``): the floor fills the lower part of the
+Metric step (``[odometry] metric_step``, on by default): the floor fills the lower part of the
 frames and the camera rides at a fixed height, so matches at least ``floor_min_tan_down``
 (``(v - cy) / f``) below the optical axis in both frames are taken as floor points, related
 by the plane-induced homography ``R + u n^T`` (``u = t / h``: the translation over the
@@ -196,6 +196,25 @@ def floor_basis(pitch_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array([0.0, c, s]), np.array([0.0, -s, c]), np.array([1.0, 0.0, 0.0])
 
 
+def turn_about_normal(raw_yaw_rad: float, pitch_rad: float) -> float:
+    """The angle ``phi`` of the rotation about the floor normal ``n`` (:func:`floor_basis`)
+    whose raw yaw (:func:`~carttrack.geometry.camera.raw_yaw_rad`: ``atan2(R[2, 0], R[2, 2])``)
+    is ``raw_yaw_rad``: for ``R = Rodrigues(phi n)``, ``n = (0, c, s)``,
+    ``tan(raw) = -c sin(phi) / (cos(phi) + (1 - cos(phi)) s^2)``; ``-raw`` at pitch 0. Of
+    the two solutions the one nearer ``-raw``."""
+    c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+    sy, cy = math.sin(raw_yaw_rad), math.cos(raw_yaw_rad)
+    # a sin(phi) + b cos(phi) = k
+    a, b, k = -c * cy, -sy * c * c, sy * s * s
+    r = math.hypot(a, b)
+    if r < 1e-12:
+        return -raw_yaw_rad
+    alpha = math.atan2(a, b)
+    d = math.acos(max(-1.0, min(1.0, k / r)))
+    sols = [float(wrap_rad(alpha + d)), float(wrap_rad(alpha - d))]
+    return min(sols, key=lambda phi: abs(float(wrap_rad(phi + raw_yaw_rad))))
+
+
 def floor_displacement(rays_r: np.ndarray, rays_q: np.ndarray, raw_yaw_rad: float, pitch_rad: float,
                        threshold: float, min_tan_down: float) -> tuple[float, float, int]:
     """The camera's displacement over its height above the floor between two views from
@@ -206,9 +225,9 @@ def floor_displacement(rays_r: np.ndarray, rays_q: np.ndarray, raw_yaw_rad: floa
 
     The floor points (at least ``min_tan_down`` below the optical axis in both views: the
     same points at every pitch, so that pitches compare on one set) obey
-    ``x_q ~ R x_r + (n . x_r) u`` with ``R`` the rotation by ``-raw_yaw_rad`` about the
-    floor normal ``n`` (the camera's yaw as :func:`~carttrack.geometry.camera.raw_yaw_rad`
-    measures it, ``X_q = R X_r + t``) and ``u = t / h`` in the floor plane (two unknowns);
+    ``x_q ~ R x_r + (n . x_r) u`` with ``R`` the rotation about the floor normal ``n`` whose
+    raw yaw is ``raw_yaw_rad`` (:func:`turn_about_normal`; the camera's yaw as
+    :func:`~carttrack.geometry.camera.raw_yaw_rad` measures it, ``X_q = R X_r + t``) and ``u = t / h`` in the floor plane (two unknowns);
     each point gives two equations linear in ``u``. Every point's own solution is a
     hypothesis; the one with the most points within ``threshold`` (normalised units:
     pixels over the focal length) wins, then least squares on its inliers, twice. The
@@ -223,7 +242,7 @@ def floor_displacement(rays_r: np.ndarray, rays_q: np.ndarray, raw_yaw_rad: floa
     if floor.sum() < 2:
         return math.nan, math.nan, int(floor.sum())
     xr, xq, w = xr[floor], xq[floor], w[floor]
-    R, _ = cv2.Rodrigues(-float(raw_yaw_rad) * n)
+    R, _ = cv2.Rodrigues(turn_about_normal(float(raw_yaw_rad), pitch_rad) * n)
     p = xr @ R.T
     U = np.column_stack([fwd, right])  # u = U @ c
     # w (xq_x u_z - u_x) = p_x - xq_x p_z,  w (xq_y u_z - u_y) = p_y - xq_y p_z

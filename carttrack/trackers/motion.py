@@ -32,7 +32,7 @@ exactly). Where a step has odometry:
   and the turns on the spot;
 * displacement: a metric ``dpos_m`` (forward, left in the earlier pose's frame, std
   ``sigma_xy_m``) replaces the speed and the lateral drift; a direction ``dir_rad``
-  alone (visual odometry: no scale) keeps the speed's length and turns the step into
+  alone (visual odometry where the floor is not seen: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
   change departs from the median of its neighbours' (``SPIKE_WINDOW`` steps on each
