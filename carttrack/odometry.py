@@ -22,6 +22,12 @@ angles counter-clockwise, radians, wrapped to (-pi, pi]):
   standard deviation. NaN where unknown (no parallax: a standing cart; a time gap).
   Where ``dpos_m`` is known the direction is implied by it and ``dir_rad`` may be NaN.
 
+``source`` says where it comes from: ``"visual"`` (:mod:`carttrack.geometry.odometry`),
+``"file:NAME"`` (a ``smooth`` CSV), ... The sigma of a visual metric displacement is
+calibrated against the labelled steps of the reference videos, so it already holds the
+labels' frame-to-frame jitter: the motion model adds its ``jitter_sigma_m`` only to the
+displacements of the other sources (:data:`JITTER_INCLUDED_SOURCES`).
+
 A step may carry any subset: rotation only (a gyro, or a standing cart seen by the
 camera), rotation and direction (visual odometry), rotation and displacement (wheel
 odometry), or nothing (a time gap, a failed match). A tracker uses what a step has and
@@ -34,6 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .angles import wrap_rad
+
+# sources whose metric displacement sigma is calibrated against labelled steps (it holds the labels' jitter)
+JITTER_INCLUDED_SOURCES = frozenset({"visual"})
 
 
 @dataclass(frozen=True)
@@ -84,6 +93,12 @@ class Odometry:
     @property
     def has_displacement(self) -> np.ndarray:
         return np.isfinite(self.dpos_m[:, 0])
+
+    @property
+    def xy_sigma_holds_jitter(self) -> bool:
+        """Whether ``sigma_xy_m`` already holds the labels' frame-to-frame jitter (a sigma
+        calibrated against labelled steps: :data:`JITTER_INCLUDED_SOURCES`)."""
+        return self.source in JITTER_INCLUDED_SOURCES
 
     @property
     def has_direction(self) -> np.ndarray:

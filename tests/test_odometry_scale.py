@@ -175,3 +175,35 @@ def test_metric_step_falls_back_where_the_floor_is_not_seen(scene, tmp_path, cap
     assert (off.scale_reason[off.kind != EMPTY] == S_OFF).all()
     assert np.array_equal(off.dtheta_rad, st.dtheta_rad, equal_nan=True)
     assert np.array_equal(off.dir_rad, st.dir_rad, equal_nan=True)
+
+
+def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
+    """The visual metric step's sigma is calibrated against the labelled steps, so it holds
+    the labels' jitter already: the motion model adds ``jitter_sigma_m`` only to the
+    displacements of other sources (a smooth CSV's wheel odometry), in every tracker's use."""
+    from carttrack.config import MotionConfig
+    from carttrack.odometry import Odometry
+    from carttrack.trackers.motion import CartMotionModel, odometry_steps
+    n = 3
+    nan = np.full(n, np.nan)
+    dpos = np.array([[np.nan, np.nan], [0.2, 0.01], [0.0, 0.0]])
+    sig = np.array([np.nan, 0.02, 0.005])
+    vis = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "visual"), n)
+    ext = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "file:odo.csv"), n)
+    assert vis[1].xy_holds_jitter and not ext[1].xy_holds_jitter
+    cfg = replace(MotionConfig(), odometry_outlier_prob=0.0)
+    mm = CartMotionModel(cfg, math.radians(0.5))
+    dt = 1.0 / 3.0
+    _, cov_v = mm.odometry_between(dt, vis[1])
+    _, cov_e = mm.odometry_between(dt, ext[1])
+    assert cov_v[0, 0] == pytest.approx(0.02 ** 2) and cov_v[1, 1] == pytest.approx(0.02 ** 2)
+    assert cov_e[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
+    assert mm.ukf_process_cov(dt, vis[1])[0, 0] == pytest.approx(0.02 ** 2)
+    assert mm.ukf_process_cov(dt, ext[1])[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
+    # the particle filter: the spread of the propagated particles about the measured (standing) step
+    rng = np.random.default_rng(0)
+    for steps, extra in ((vis, 0.0), (ext, cfg.jitter_sigma_m)):
+        st = np.zeros((20000, 4))
+        mm.propagate(st, dt, rng, steps[2])
+        spread = st[:, :2].std(axis=0)
+        assert np.allclose(spread, math.hypot(0.005, extra), rtol=0.05), (spread, extra)

@@ -31,7 +31,10 @@ exactly). Where a step has odometry:
 * heading change: ``dtheta_rad`` with its ``sigma_theta_rad`` replaces the random walk
   and the turns on the spot;
 * displacement: a metric ``dpos_m`` (forward, left in the earlier pose's frame, std
-  ``sigma_xy_m``) replaces the speed and the lateral drift; a direction ``dir_rad``
+  ``sigma_xy_m``) replaces the speed and the lateral drift (the label jitter
+  ``jitter_sigma`` is added to its std unless the sigma already holds it: a visual
+  metric step, calibrated against the labelled steps, ``OdometryStep.xy_holds_jitter``;
+  evaluation/results_odometry_scale.md); a direction ``dir_rad``
   alone (visual odometry where the floor is not seen: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
@@ -218,6 +221,7 @@ class OdometryStep:
     sigma_xy_m: float = math.nan
     dir_rad: float = math.nan
     sigma_dir_rad: float = math.nan
+    xy_holds_jitter: bool = False  # sigma_xy_m already holds the labels' jitter (calibrated on labelled steps)
 
     @property
     def has_rotation(self) -> bool:
@@ -292,7 +296,8 @@ def odometry_steps(odometry: Odometry | None, n: int) -> list[OdometryStep | Non
     for i in range(1, n):
         s = OdometryStep(float(odometry.dtheta_rad[i]), float(odometry.sigma_theta_rad[i]),
                          (float(odometry.dpos_m[i, 0]), float(odometry.dpos_m[i, 1])), float(odometry.sigma_xy_m[i]),
-                         float(odometry.dir_rad[i]), float(odometry.sigma_dir_rad[i]))
+                         float(odometry.dir_rad[i]), float(odometry.sigma_dir_rad[i]),
+                         odometry.xy_sigma_holds_jitter)
         out[i] = None if s.empty else s
     return out
 
@@ -353,6 +358,8 @@ class CartMotionModel:
             h1 = states[use, 2]  # wrapped blind heading; unwrapped below
             h1 = h0u + wrap_rad(h1 - h0u)
         iso = math.hypot(cfg.jitter_sigma_m, cfg.gap_sigma_mps * g)
+        if step.has_displacement and step.xy_holds_jitter:
+            iso = math.sqrt(self._gap_var(g))
         ch, sh = np.cos(h0u), np.sin(h0u)
         if step.has_displacement:
             f = step.dpos_m[0] + z[:, 1] * step.sigma_xy_m
@@ -378,6 +385,10 @@ class CartMotionModel:
         states[use, :2] = xy
         states[use, 2] = wrap_rad(h1)
         states[use, 3] = v
+
+    def _gap_var(self, gap_s: float) -> float:
+        """Position variance (m^2) of the part of a step beyond ``coherence_s``."""
+        return (self.cfg.gap_sigma_mps * gap_s) ** 2
 
     # --- smoothers ---
     def between_sigmas(self, dt: float) -> np.ndarray:
@@ -411,7 +422,7 @@ class CartMotionModel:
             cov[2, 2] = math.pi ** 2
         if step.has_displacement:
             mean[:2] = step.dpos_m
-            cov[0, 0] = cov[1, 1] = step.sigma_xy_m ** 2 + jit2
+            cov[0, 0] = cov[1, 1] = step.sigma_xy_m ** 2 + (self._gap_var(g) if step.xy_holds_jitter else jit2)
         elif step.has_direction:
             length = abs(float(speed_mps)) * c
             u = np.array([math.cos(step.dir_rad), math.sin(step.dir_rad)])
@@ -441,7 +452,8 @@ class CartMotionModel:
                 return False
         if step.has_displacement:
             d = math.hypot(rel[0] - step.dpos_m[0], rel[1] - step.dpos_m[1])
-            if d > k * math.sqrt(step.sigma_xy_m ** 2 + cfg.jitter_sigma_m ** 2 + cfg.odometry_gate_slack_m ** 2):
+            jit = 0.0 if step.xy_holds_jitter else cfg.jitter_sigma_m ** 2
+            if d > k * math.sqrt(step.sigma_xy_m ** 2 + jit + cfg.odometry_gate_slack_m ** 2):
                 return False
         elif step.has_direction and math.hypot(rel[0], rel[1]) >= 0.1:
             e = abs(float(wrap_rad(math.atan2(rel[1], rel[0]) - step.dir_rad)))
@@ -518,6 +530,6 @@ class CartMotionModel:
             q[2, 2] = step.sigma_theta_rad ** 2
         if step.has_displacement:
             c, g = split_dt(dt, self.cfg)
-            q[0, 0] = q[1, 1] = (step.sigma_xy_m ** 2 + self.cfg.jitter_sigma_m ** 2
-                                 + (self.cfg.gap_sigma_mps * g) ** 2)
+            jit = 0.0 if step.xy_holds_jitter else self.cfg.jitter_sigma_m ** 2
+            q[0, 0] = q[1, 1] = step.sigma_xy_m ** 2 + jit + self._gap_var(g)
         return q
