@@ -179,8 +179,9 @@ def test_metric_step_falls_back_where_the_floor_is_not_seen(scene, tmp_path, cap
 
 def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
     """The visual metric step's sigma is calibrated against the labelled steps, so it holds
-    the labels' jitter already: the motion model adds ``jitter_sigma_m`` only to the
-    displacements of other sources (a smooth CSV's wheel odometry), in every tracker's use."""
+    the labels' jitter already: the smoothers and the UKF add ``jitter_sigma_m`` only to the
+    displacements of other sources (a smooth CSV's wheel odometry); the particle filter
+    adds it to every displacement (its particles' spread)."""
     from carttrack.config import MotionConfig
     from carttrack.odometry import Odometry
     from carttrack.trackers.motion import CartMotionModel, odometry_steps
@@ -202,7 +203,7 @@ def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
     assert mm.ukf_process_cov(dt, ext[1])[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
     # the particle filter: the spread of the propagated particles about the measured (standing) step
     rng = np.random.default_rng(0)
-    for steps, extra in ((vis, 0.0), (ext, cfg.jitter_sigma_m)):
+    for steps, extra in ((vis, cfg.jitter_sigma_m), (ext, cfg.jitter_sigma_m)):
         st = np.zeros((20000, 4))
         mm.propagate(st, dt, rng, steps[2])
         spread = st[:, :2].std(axis=0)

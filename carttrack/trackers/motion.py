@@ -31,10 +31,12 @@ exactly). Where a step has odometry:
 * heading change: ``dtheta_rad`` with its ``sigma_theta_rad`` replaces the random walk
   and the turns on the spot;
 * displacement: a metric ``dpos_m`` (forward, left in the earlier pose's frame, std
-  ``sigma_xy_m``) replaces the speed and the lateral drift (the label jitter
-  ``jitter_sigma`` is added to its std unless the sigma already holds it: a visual
-  metric step, calibrated against the labelled steps, ``OdometryStep.xy_holds_jitter``;
-  evaluation/results_odometry_scale.md); a direction ``dir_rad``
+  ``sigma_xy_m``) replaces the speed and the lateral drift; the smoothers and the UKF
+  add the label jitter ``jitter_sigma`` to its std unless the sigma already holds it (a
+  visual metric step, calibrated against the labelled steps:
+  ``OdometryStep.xy_holds_jitter``); the particle filter always adds it (its particles'
+  spread: without it the smoother's particle-filter start turned video 0's orientation
+  1.2 deg worse; evaluation/results_odometry_scale.md); a direction ``dir_rad``
   alone (visual odometry where the floor is not seen: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
@@ -358,8 +360,6 @@ class CartMotionModel:
             h1 = states[use, 2]  # wrapped blind heading; unwrapped below
             h1 = h0u + wrap_rad(h1 - h0u)
         iso = math.hypot(cfg.jitter_sigma_m, cfg.gap_sigma_mps * g)
-        if step.has_displacement and step.xy_holds_jitter:
-            iso = math.sqrt(self._gap_var(g))
         ch, sh = np.cos(h0u), np.sin(h0u)
         if step.has_displacement:
             f = step.dpos_m[0] + z[:, 1] * step.sigma_xy_m
