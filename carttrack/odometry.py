@@ -25,7 +25,7 @@ angles counter-clockwise, radians, wrapped to (-pi, pi]):
 ``source`` says where it comes from: ``"visual"`` (:mod:`carttrack.geometry.odometry`),
 ``"file:NAME"`` (a ``smooth`` CSV), ... The sigma of a visual metric displacement is
 calibrated against the labelled steps of the reference videos, so it already holds the
-labels' frame-to-frame jitter: the smoothers and the UKF add the motion model's
+labels' frame-to-frame jitter: the smoothers add the motion model's
 ``jitter_sigma_m`` only to the displacements of the other sources
 (:data:`JITTER_INCLUDED_SOURCES`; :mod:`carttrack.trackers.motion`).
 

@@ -179,9 +179,9 @@ def test_metric_step_falls_back_where_the_floor_is_not_seen(scene, tmp_path, cap
 
 def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
     """The visual metric step's sigma is calibrated against the labelled steps, so it holds
-    the labels' jitter already: the smoothers and the UKF add ``jitter_sigma_m`` only to the
-    displacements of other sources (a smooth CSV's wheel odometry); the particle filter
-    adds it to every displacement (its particles' spread)."""
+    the labels' jitter already: the smoothers add ``jitter_sigma_m`` only to the
+    displacements of other sources (a smooth CSV's wheel odometry); the filters (particle
+    filter, UKF) add it to every displacement (measured better for them)."""
     from carttrack.config import MotionConfig
     from carttrack.odometry import Odometry
     from carttrack.trackers.motion import CartMotionModel, odometry_steps
@@ -199,8 +199,8 @@ def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
     _, cov_e = mm.odometry_between(dt, ext[1])
     assert cov_v[0, 0] == pytest.approx(0.02 ** 2) and cov_v[1, 1] == pytest.approx(0.02 ** 2)
     assert cov_e[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
-    assert mm.ukf_process_cov(dt, vis[1])[0, 0] == pytest.approx(0.02 ** 2)
-    assert mm.ukf_process_cov(dt, ext[1])[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
+    for steps in (vis, ext):
+        assert mm.ukf_process_cov(dt, steps[1])[0, 0] == pytest.approx(0.02 ** 2 + cfg.jitter_sigma_m ** 2)
     # the particle filter: the spread of the propagated particles about the measured (standing) step
     rng = np.random.default_rng(0)
     for steps, extra in ((vis, cfg.jitter_sigma_m), (ext, cfg.jitter_sigma_m)):

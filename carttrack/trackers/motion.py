@@ -31,12 +31,12 @@ exactly). Where a step has odometry:
 * heading change: ``dtheta_rad`` with its ``sigma_theta_rad`` replaces the random walk
   and the turns on the spot;
 * displacement: a metric ``dpos_m`` (forward, left in the earlier pose's frame, std
-  ``sigma_xy_m``) replaces the speed and the lateral drift; the smoothers and the UKF
-  add the label jitter ``jitter_sigma`` to its std unless the sigma already holds it (a
-  visual metric step, calibrated against the labelled steps:
-  ``OdometryStep.xy_holds_jitter``); the particle filter always adds it (its particles'
-  spread: without it the smoother's particle-filter start turned video 0's orientation
-  1.2 deg worse; evaluation/results_odometry_scale.md); a direction ``dir_rad``
+  ``sigma_xy_m``) replaces the speed and the lateral drift; the smoothers add the label
+  jitter ``jitter_sigma`` to its std unless the sigma already holds it (a visual metric
+  step, calibrated against the labelled steps: ``OdometryStep.xy_holds_jitter``); the
+  filters always add it (measured: without it the particle filter, which starts the
+  smoother, turned video 0's orientation 1.2 deg worse, and the UKF lost 0.02 m pooled;
+  evaluation/results_odometry_scale.md); a direction ``dir_rad``
   alone (visual odometry where the floor is not seen: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
@@ -530,6 +530,5 @@ class CartMotionModel:
             q[2, 2] = step.sigma_theta_rad ** 2
         if step.has_displacement:
             c, g = split_dt(dt, self.cfg)
-            jit = 0.0 if step.xy_holds_jitter else self.cfg.jitter_sigma_m ** 2
-            q[0, 0] = q[1, 1] = step.sigma_xy_m ** 2 + jit + self._gap_var(g)
+            q[0, 0] = q[1, 1] = step.sigma_xy_m ** 2 + self.cfg.jitter_sigma_m ** 2 + self._gap_var(g)
         return q
