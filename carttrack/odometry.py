@@ -15,11 +15,19 @@ angles counter-clockwise, radians, wrapped to (-pi, pi]):
   ``sigma_theta_rad`` (N,) its standard deviation. NaN where unknown.
 * ``dpos_m`` (N, 2): metric displacement (forward, left) in metres;
   ``sigma_xy_m`` (N,) its isotropic standard deviation. NaN where unknown (visual
-  odometry has no scale and leaves it NaN).
+  odometry measures it where the floor is seen, :mod:`carttrack.geometry.odometry`, and
+  leaves it NaN elsewhere).
 * ``dir_rad`` (N,): direction of the displacement, ``atan2(left, forward)``
   (0 = straight ahead, pi = backwards), without its length; ``sigma_dir_rad`` (N,) its
   standard deviation. NaN where unknown (no parallax: a standing cart; a time gap).
   Where ``dpos_m`` is known the direction is implied by it and ``dir_rad`` may be NaN.
+
+``source`` says where it comes from: ``"visual"`` (:mod:`carttrack.geometry.odometry`),
+``"file:NAME"`` (a ``smooth`` CSV), ... The sigma of a visual metric displacement is
+calibrated against the labelled steps of the reference videos, so it already holds the
+labels' frame-to-frame jitter: the smoothers add the motion model's
+``jitter_sigma_m`` only to the displacements of the other sources
+(:data:`JITTER_INCLUDED_SOURCES`; :mod:`carttrack.trackers.motion`).
 
 A step may carry any subset: rotation only (a gyro, or a standing cart seen by the
 camera), rotation and direction (visual odometry), rotation and displacement (wheel
@@ -33,6 +41,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .angles import wrap_rad
+
+# sources whose metric displacement sigma is calibrated against labelled steps (it holds the labels' jitter)
+JITTER_INCLUDED_SOURCES = frozenset({"visual"})
 
 
 @dataclass(frozen=True)
@@ -83,6 +94,12 @@ class Odometry:
     @property
     def has_displacement(self) -> np.ndarray:
         return np.isfinite(self.dpos_m[:, 0])
+
+    @property
+    def xy_sigma_holds_jitter(self) -> bool:
+        """Whether ``sigma_xy_m`` already holds the labels' frame-to-frame jitter (a sigma
+        calibrated against labelled steps: :data:`JITTER_INCLUDED_SOURCES`)."""
+        return self.source in JITTER_INCLUDED_SOURCES
 
     @property
     def has_direction(self) -> np.ndarray:

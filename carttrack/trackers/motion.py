@@ -31,8 +31,13 @@ exactly). Where a step has odometry:
 * heading change: ``dtheta_rad`` with its ``sigma_theta_rad`` replaces the random walk
   and the turns on the spot;
 * displacement: a metric ``dpos_m`` (forward, left in the earlier pose's frame, std
-  ``sigma_xy_m``) replaces the speed and the lateral drift; a direction ``dir_rad``
-  alone (visual odometry: no scale) keeps the speed's length and turns the step into
+  ``sigma_xy_m``) replaces the speed and the lateral drift; the smoothers add the label
+  jitter ``jitter_sigma`` to its std unless the sigma already holds it (a visual metric
+  step, calibrated against the labelled steps: ``OdometryStep.xy_holds_jitter``); the
+  filters always add it (measured: without it the particle filter, which starts the
+  smoother, turned video 0's orientation 1.2 deg worse, and the UKF lost 0.02 m pooled;
+  evaluation/results_odometry_scale.md); a direction ``dir_rad``
+  alone (visual odometry where the floor is not seen: no scale) keeps the speed's length and turns the step into
   that direction (std ``sigma_dir_rad``);
 * robustness (odometry fails: a wrong match, a moving crowd): a step whose heading
   change departs from the median of its neighbours' (``SPIKE_WINDOW`` steps on each
@@ -218,6 +223,7 @@ class OdometryStep:
     sigma_xy_m: float = math.nan
     dir_rad: float = math.nan
     sigma_dir_rad: float = math.nan
+    xy_holds_jitter: bool = False  # sigma_xy_m already holds the labels' jitter (calibrated on labelled steps)
 
     @property
     def has_rotation(self) -> bool:
@@ -292,7 +298,8 @@ def odometry_steps(odometry: Odometry | None, n: int) -> list[OdometryStep | Non
     for i in range(1, n):
         s = OdometryStep(float(odometry.dtheta_rad[i]), float(odometry.sigma_theta_rad[i]),
                          (float(odometry.dpos_m[i, 0]), float(odometry.dpos_m[i, 1])), float(odometry.sigma_xy_m[i]),
-                         float(odometry.dir_rad[i]), float(odometry.sigma_dir_rad[i]))
+                         float(odometry.dir_rad[i]), float(odometry.sigma_dir_rad[i]),
+                         odometry.xy_sigma_holds_jitter)
         out[i] = None if s.empty else s
     return out
 
@@ -379,6 +386,10 @@ class CartMotionModel:
         states[use, 2] = wrap_rad(h1)
         states[use, 3] = v
 
+    def _gap_var(self, gap_s: float) -> float:
+        """Position variance (m^2) of the part of a step beyond ``coherence_s``."""
+        return (self.cfg.gap_sigma_mps * gap_s) ** 2
+
     # --- smoothers ---
     def between_sigmas(self, dt: float) -> np.ndarray:
         """Std (forward, lateral, heading) of the blind between factor (:func:`between_sigmas`)."""
@@ -411,7 +422,7 @@ class CartMotionModel:
             cov[2, 2] = math.pi ** 2
         if step.has_displacement:
             mean[:2] = step.dpos_m
-            cov[0, 0] = cov[1, 1] = step.sigma_xy_m ** 2 + jit2
+            cov[0, 0] = cov[1, 1] = step.sigma_xy_m ** 2 + (self._gap_var(g) if step.xy_holds_jitter else jit2)
         elif step.has_direction:
             length = abs(float(speed_mps)) * c
             u = np.array([math.cos(step.dir_rad), math.sin(step.dir_rad)])
@@ -441,7 +452,8 @@ class CartMotionModel:
                 return False
         if step.has_displacement:
             d = math.hypot(rel[0] - step.dpos_m[0], rel[1] - step.dpos_m[1])
-            if d > k * math.sqrt(step.sigma_xy_m ** 2 + cfg.jitter_sigma_m ** 2 + cfg.odometry_gate_slack_m ** 2):
+            jit = 0.0 if step.xy_holds_jitter else cfg.jitter_sigma_m ** 2
+            if d > k * math.sqrt(step.sigma_xy_m ** 2 + jit + cfg.odometry_gate_slack_m ** 2):
                 return False
         elif step.has_direction and math.hypot(rel[0], rel[1]) >= 0.1:
             e = abs(float(wrap_rad(math.atan2(rel[1], rel[0]) - step.dir_rad)))
@@ -518,6 +530,5 @@ class CartMotionModel:
             q[2, 2] = step.sigma_theta_rad ** 2
         if step.has_displacement:
             c, g = split_dt(dt, self.cfg)
-            q[0, 0] = q[1, 1] = (step.sigma_xy_m ** 2 + self.cfg.jitter_sigma_m ** 2
-                                 + (self.cfg.gap_sigma_mps * g) ** 2)
+            q[0, 0] = q[1, 1] = step.sigma_xy_m ** 2 + self.cfg.jitter_sigma_m ** 2 + self._gap_var(g)
         return q
