@@ -167,7 +167,9 @@ class SmootherSection:
     min_responsibility: float = 0.02     # em: frames whose inlier responsibility is below this get no factor
     robust: str = "cauchy"               # kernel on the unary factors: cauchy, huber, tukey or none
     robust_k: float = positive(2.0)  # kernel width, in standard deviations
-    max_lm_iterations: int = at_least(1, 10)  # Levenberg-Marquardt iterations per round (warm-started)
+    max_lm_iterations: int = at_least(1, 10)  # optimizer iterations per round (warm-started; the name is historical)
+    optimizer: str = "dogleg"            # batch smoother's optimizer of each round: dogleg (Powell's trust region, one
+                                         # elimination per iteration) or lm (Levenberg-Marquardt: each rejected step re-eliminates)
     marginals: bool = True               # per-frame covariance from gtsam.Marginals
     min_heading_sigma_deg: float = 1.0   # floor of the between-factor heading std
     sequence_start: bool = True          # also start from the most likely candidate sequence (Viterbi) and keep
@@ -323,6 +325,7 @@ CONFIG_FILES = {"pf": "pf.toml", "smoother": "smoother.toml", "fixedlag": "smoot
 CHOICES = {("smoother", "robust"): ("cauchy", "huber", "tukey", "none"),
            ("smoother", "association"): ("em", "max-mixture"),
            ("smoother", "motion_prior"): ("between", "wnoa"),
+           ("smoother", "optimizer"): ("dogleg", "lm"),
            ("fixedlag", "method"): ("incremental", "batch"),
            ("verify", "matcher"): ("matmul", "bf"),
            ("verify", "ransac"): ("usac_fast", "usac_default", "usac_magsac", "ransac"),

@@ -20,7 +20,8 @@ likelihood, the between factors and a penalty on backward motion) goes on to
 local EM cannot leave that basin; the sequence has no start to lose.
 
 Data association, iterated from a start (``smoother.iterations`` rounds of: associate
-at the current estimate, optimise with Levenberg-Marquardt):
+at the current estimate, optimise with gtsam's dogleg optimizer, or with
+Levenberg-Marquardt where ``smoother.optimizer = "lm"``: :func:`optimizer_params`):
 
 * ``association = "em"`` (default): each frame gets one factor equal (up to a
   constant) to the responsibility-weighted sum of its candidates' Gaussian factors,
@@ -105,6 +106,31 @@ def _ordering(n: int, frame_order: bool, velocities: bool = False) -> gtsam.Orde
     if not velocities:
         return gtsam.Ordering(list(frames))
     return gtsam.Ordering([k for i in frames for k in (i, velocity_key(i))])
+
+
+def optimizer_params(sc, ordering: gtsam.Ordering):
+    """The gtsam optimizer class of one association round (``smoother.optimizer``) and
+    its parameters: at most ``smoother.max_lm_iterations`` iterations, relative and
+    absolute error tolerance 1e-4, the given elimination ``ordering`` (a chain: no
+    fill-in, no COLAMD per solve).
+
+    ``dogleg`` (default): Powell's dogleg, gtsam's default trust region (initial radius
+    1). Each iteration linearises and eliminates once; a rejected step only shrinks the
+    radius and re-evaluates the error. ``lm``: Levenberg-Marquardt with gtsam's defaults
+    (lambda 1e-5, factor 10), where each rejected step re-eliminates the damped system:
+    on the 4,973-frame speed sequence 152 eliminations in 61 iterations (91 rejected
+    steps) against dogleg's 71 (``evaluation/results_tracker_speed.md``)."""
+    if sc.optimizer == "dogleg":
+        cls, params = gtsam.DoglegOptimizer, gtsam.DoglegParams()
+    elif sc.optimizer == "lm":
+        cls, params = gtsam.LevenbergMarquardtOptimizer, gtsam.LevenbergMarquardtParams()
+    else:
+        raise ValueError(f"smoother.optimizer = {sc.optimizer!r}: expected 'dogleg' or 'lm'")
+    params.setMaxIterations(sc.max_lm_iterations)
+    params.setRelativeErrorTol(1e-4)
+    params.setAbsoluteErrorTol(1e-4)
+    params.setOrdering(ordering)
+    return cls, params
 
 
 def _rot3(theta: float) -> np.ndarray:
@@ -500,11 +526,7 @@ class SmootherTracker:
         weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
         est = init.copy()
         chosen = None
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(sc.max_lm_iterations)
-        params.setRelativeErrorTol(1e-4)
-        params.setAbsoluteErrorTol(1e-4)
-        params.setOrdering(elimination_ordering(n, velocities=fac.wnoa))  # a chain: no fill-in, no COLAMD per solve
+        optimizer, params = optimizer_params(sc, elimination_ordering(n, velocities=fac.wnoa))
         rounds = 0
         converged = False
         values = fac.values(est, init_velocities)
@@ -529,7 +551,7 @@ class SmootherTracker:
                 for i in np.nonzero(sel >= 0)[0]:
                     g.add(fac.unary(int(i), int(sel[i])))
             graph = g
-            values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            values = optimizer(graph, values, params).optimize()
             new = _poses(values, n)
             step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
             est = new
