@@ -11,10 +11,16 @@
    in its own process: wall time and peak memory (``/usr/bin/time``), exit status.
 3. Accuracy: the error tables of two ``benchmark.py`` results files (``--accuracy
    BEFORE AFTER``, and ``--synthetic-accuracy BEFORE AFTER``) side by side.
+4. Leave-one-video-out accuracy of a checkout (``--lovo-run PREFIX``, the checkout
+   ``--code``): the exact per-video and pooled means on the real data with verification
+   off and on, and on the synthetic store; ``--lovo-compare BEFORE AFTER`` puts two such
+   runs side by side with the verdict of the accuracy rule for result-changing speed-ups
+   (:data:`RULE_POOLED_POS_M` and the two after it).
 
 usage: python evaluation/tracker_speed.py [--data DIR (default $CARTTRACK_DATA)] [--baseline DIR]
        [--repeats 3] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
        [--accuracy BEFORE.md AFTER.md] [--synthetic-accuracy BEFORE.md AFTER.md]
+       [--lovo-run PREFIX [--code DIR]] [--lovo-compare BEFORE_PREFIX AFTER_PREFIX]
        [--out evaluation/results_tracker_speed.md]
 """
 from __future__ import annotations
@@ -218,6 +224,77 @@ def accuracy_rows(before: Path, after: Path) -> str:
     return "\n".join(rows) + "\n"
 
 
+# leave-one-video-out accuracy of one checkout, in a subprocess whose sys.path starts at it:
+# argv ROOT DATA|--synthetic OUT.json; real data with verification off and on (verify="both"),
+# odometry on (the default); the exact pooled and per-video means
+LOVO_CHILD = r"""
+import datetime, json, os, sys, time
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+import carttrack
+assert str(Path(carttrack.__file__).resolve()).startswith(str(Path(sys.argv[1]).resolve())), carttrack.__file__
+from carttrack.cache import atomic_write_text, default_cache_dir
+from carttrack.data import load_dataset
+from carttrack.protocol import evaluate_lovo
+cache = default_cache_dir()
+syn = sys.argv[2] == "--synthetic"
+if syn:
+    from carttrack.synthetic import SyntheticConfig, ensure_synthetic_store
+    data = ensure_synthetic_store(cache, SyntheticConfig(seed=0), progress=False)
+else:
+    data = Path(sys.argv[2])
+ds = load_dataset(data)
+t0, l0 = time.perf_counter(), os.getloadavg()
+ev = evaluate_lovo(ds, ["cnn"], sys.argv[4].split(","), 10, cache, 0, progress=False, **({} if syn else {"verify": "both"}))
+out = {"root": sys.argv[1], "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+       "wall_s": time.perf_counter() - t0, "load_start": l0, "load_end": os.getloadavg(), "methods": {}}
+for m in ev.methods:
+    out["methods"][m] = {("all" if v is None else str(v)): [ev.stats(m, v).pos_mean_m, ev.stats(m, v).ori_mean_deg]
+                         for v in [*ev.videos, None]}
+atomic_write_text(Path(sys.argv[3]), json.dumps(out, indent=1))
+"""
+
+# the accuracy rule of a result-changing speed-up (issue 17 item 3): per changed tracker, pooled
+# mean position error up by at most this (m), pooled mean orientation error by at most this (deg),
+# and no single video's mean position error up by more than this (m)
+RULE_POOLED_POS_M, RULE_POOLED_ORI_DEG, RULE_VIDEO_POS_M = 0.002, 0.05, 0.01
+
+
+def lovo_run(root: Path, data: Path | None, out: Path, trackers) -> None:
+    """Leave-one-video-out means of checkout ``root`` into ``out`` (JSON): on the real
+    data ``data`` (verification off and on) or, with ``data`` None, the synthetic store."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": ""}
+    r = subprocess.run([sys.executable, "-c", LOVO_CHILD, str(root), "--synthetic" if data is None else str(data),
+                        str(out), ",".join(["none", *trackers])], capture_output=True, text=True, env=env,
+                       cwd=str(root))
+    if r.returncode != 0:
+        raise RuntimeError(f"leave-one-video-out run of {root} failed: {r.stderr[-2000:]}")
+
+
+def lovo_rows(before: dict, after: dict) -> tuple[str, bool]:
+    """Per method and video the mean position / orientation error before and after (4 and 3
+    decimals), and per changed method the rule's verdict; True when every changed method
+    passes it."""
+    rows = ["| method | video | mean pos (m) before / after | change (m) | mean ori (deg) before / after | change (deg) "
+            "| rule |", "|---|---|---|---|---|---|---|"]
+    ok_all = True
+    for m, per in before["methods"].items():
+        if m not in after["methods"]:
+            continue
+        new = after["methods"][m]
+        same = per == new
+        vids = [v for v in per if v != "all"]
+        worst = max(new[v][0] - per[v][0] for v in vids)
+        dp, do = new["all"][0] - per["all"][0], new["all"][1] - per["all"][1]
+        ok = same or (dp <= RULE_POOLED_POS_M and do <= RULE_POOLED_ORI_DEG and worst <= RULE_VIDEO_POS_M)
+        ok_all &= ok
+        for v in [*vids, "all"]:
+            verdict = ("same" if same else ("pass" if ok else "**FAIL**")) if v == "all" else ""
+            rows.append(f"| {m} | {v} | {per[v][0]:.4f} / {new[v][0]:.4f} | {new[v][0] - per[v][0]:+.4f} | "
+                        f"{per[v][1]:.3f} / {new[v][1]:.3f} | {new[v][1] - per[v][1]:+.3f} | {verdict} |")
+    return "\n".join(rows) + "\n", ok_all
+
+
 def _commit(root: Path) -> str:
     try:
         out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True, text=True)
@@ -237,8 +314,13 @@ def main(argv=None) -> int:
     ap.add_argument("--long-timeout", type=float, default=1800.0)
     ap.add_argument("--accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
     ap.add_argument("--synthetic-accuracy", nargs=2, type=Path, metavar=("BEFORE", "AFTER"))
+    ap.add_argument("--lovo-run", type=Path, metavar="PREFIX",
+                    help="leave-one-video-out accuracy of --code (real data, verification off and on, and the "
+                    "synthetic store) into PREFIX_real.json and PREFIX_synthetic.json")
+    ap.add_argument("--lovo-compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"),
+                    help="two --lovo-run prefixes: every video before / after and the accuracy rule's verdict")
     ap.add_argument("--skip", default="", help="comma list of sections to skip: speed,long")
-    ap.add_argument("--code", type=Path, default=ROOT, help="the checkout whose trackers the long-sequence runs use")
+    ap.add_argument("--code", type=Path, default=ROOT, help="the checkout whose trackers the long-sequence runs and --lovo-run use")
     ap.add_argument("--out", type=Path, default=HERE / "results_tracker_speed.md")
     args = ap.parse_args(argv)
     trackers = [t for t in args.trackers.split(",") if t]
@@ -285,6 +367,24 @@ def main(argv=None) -> int:
                "tracking, writing) from `/usr/bin/time`; exit 0 with every row written is success.\n\n"
                + f"code: `{args.code}` ({_commit(args.code) if (args.code / '.git').exists() else 'a snapshot'})\n\n"
                + long_rows(args.code.resolve(), lengths, trackers, args.long_timeout) + "\n")
+    if args.lovo_run:
+        if args.data is None:
+            ap.error(f"--lovo-run needs the real data: give --data DIR or set {DATA_ENV}")
+        for kind, data in (("real", args.data), ("synthetic", None)):
+            t0 = time.perf_counter()
+            lovo_run(args.code.resolve(), data, Path(f"{args.lovo_run}_{kind}.json"), trackers)
+            print(f"leave-one-video-out ({kind}) of {args.code}: {time.perf_counter() - t0:.0f} s", flush=True)
+    if args.lovo_compare:
+        import json
+        for kind in ("real", "synthetic"):
+            b, a = (json.loads(Path(f"{p}_{kind}.json").read_text()) for p in args.lovo_compare)
+            table, ok = lovo_rows(b, a)
+            md += (f"## Leave-one-video-out accuracy ({kind}{': verification off (cnn) and on (cnn+verify)' if kind == 'real' else ''}"
+                   f"), before (`{b['root']}`, {b['date']}, load {b['load_start'][0]:.1f}) / after (`{a['root']}`, "
+                   f"{a['date']}, load {a['load_start'][0]:.1f})\n\nRule per changed method: pooled mean position error "
+                   f"up by at most {RULE_POOLED_POS_M} m, pooled mean orientation error by at most {RULE_POOLED_ORI_DEG} "
+                   f"deg, no video's mean position error up by more than {RULE_VIDEO_POS_M} m. "
+                   f"**{'Every changed method passes.' if ok else 'A changed method FAILS the rule.'}**\n\n" + table + "\n")
     if args.accuracy:
         md += (f"## Accuracy on the real videos, leave-one-video-out, cnn localizer: before (`{args.accuracy[0]}`) "
                f"/ after (`{args.accuracy[1]}`)\n\n" + accuracy_rows(*args.accuracy) + "\n")

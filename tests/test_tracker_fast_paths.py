@@ -147,3 +147,33 @@ def test_tracker_speed_reports_whether_two_checkouts_give_the_same_output(tmp_pa
     assert rows[2].startswith("| pf | 0.0e+00 | 3.2e-03 | 0.0e+00 | no |")  # wrapped: 2 pi - 6.28, not 6.28
     rows = ts.output_rows({"before": tmp_path / "a.npz", "after": tmp_path / "c.npz"}, ["pf"]).splitlines()
     assert rows[2].endswith("| yes |")
+
+
+def test_tracker_speed_lovo_rule_verdict():
+    """``tracker_speed.py --lovo-compare``: a method whose pooled error rises by more than
+    0.002 m, or one of whose videos rises by more than 0.01 m, fails; an unchanged one is
+    'same'; a small rise passes."""
+    import importlib.util
+    from pathlib import Path
+    script = Path(__file__).resolve().parents[1] / "evaluation" / "tracker_speed.py"
+    spec = importlib.util.spec_from_file_location("tracker_speed", script)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+    before = {"methods": {"cnn+smoother": {"0": [0.3, 2.0], "1": [0.2, 1.0], "all": [0.25, 1.5]},
+                          "cnn+pf": {"0": [0.4, 3.0], "1": [0.3, 2.0], "all": [0.35, 2.5]}}}
+
+    def verdict(smoother):
+        after = {"methods": {"cnn+smoother": smoother, "cnn+pf": before["methods"]["cnn+pf"]}}
+        table, ok = ts.lovo_rows(before, after)
+        rows = {r.split(" | ")[0].strip("| "): r for r in table.splitlines() if " | all | " in r}
+        assert rows["cnn+pf"].endswith("| same |")
+        return ok, rows["cnn+smoother"]
+
+    ok, row = verdict({"0": [0.301, 2.0], "1": [0.2005, 1.02], "all": [0.2508, 1.51]})
+    assert ok and row.endswith("| pass |") and "+0.0008" in row
+    ok, row = verdict({"0": [0.304, 2.0], "1": [0.2, 1.0], "all": [0.2521, 1.5]})   # pooled +0.0021 m
+    assert not ok and "FAIL" in row
+    ok, row = verdict({"0": [0.289, 2.0], "1": [0.2105, 1.0], "all": [0.2498, 1.5]})  # video 1 +0.0105 m
+    assert not ok and "FAIL" in row
+    ok, row = verdict({"0": [0.3, 2.0], "1": [0.2, 1.1], "all": [0.25, 1.551]})     # orientation +0.051 deg
+    assert not ok and "FAIL" in row
