@@ -123,7 +123,7 @@ sys.path.insert(0, sys.argv[1])
 from carttrack.trackers import make_tracker
 meas, ctx = pickle.load(open(sys.argv[2], "rb"))
 groups = {"resampling (SystematicResampler)": ("resampler.py", "__call__"),
-          "gtsam Levenberg-Marquardt": ("~", "<built-in method gtsam.gtsam.optimize>"), "motion (pf_predict)": ("motion.py", "pf_predict"),
+          "gtsam optimizer (dogleg or LM)": ("~", "<built-in method gtsam.gtsam.optimize>"), "motion (pf_predict)": ("motion.py", "pf_predict"),
           "likelihood (FrameTerms.loglik)": ("measurement_models.py", "loglik"),
           "map prior": ("map_prior.py", "log_prob"), "PF output statistics": ("pf.py", "flush"),
           "Viterbi start": ("sequence.py", "candidate_sequence"), "EM factors": ("smoother.py", "em_unaries"),
