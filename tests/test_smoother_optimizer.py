@@ -42,11 +42,16 @@ def test_optimizer_params_follow_the_config(tmp_path):
     sc = load_config("smoother", p).smoother
     cls, params = optimizer_params(sc, elimination_ordering(5))
     assert cls is gtsam.DoglegOptimizer and isinstance(params, gtsam.DoglegParams)
-    assert params.getMaxIterations() == 7 and params.getRelativeErrorTol() == 1e-4
-    p.write_text('[smoother]\nmax_lm_iterations = 7\noptimizer = "lm"\n')
+    assert params.getMaxIterations() == 7 and params.getRelativeErrorTol() == 1e-3
+    p.write_text('[smoother]\nmax_lm_iterations = 7\noptimizer = "lm"\noptimizer_relative_tol = 1e-4\n')
     cls, params = optimizer_params(load_config("smoother", p).smoother, elimination_ordering(5))
     assert cls is gtsam.LevenbergMarquardtOptimizer and isinstance(params, gtsam.LevenbergMarquardtParams)
     assert params.getMaxIterations() == 7 and params.getAbsoluteErrorTol() == 1e-4
+    assert params.getRelativeErrorTol() == 1e-4
+    for bad in ("0", "1", "-0.1"):
+        p.write_text(f"[smoother]\noptimizer_relative_tol = {bad}\n")
+        with pytest.raises(ConfigError, match="optimizer_relative_tol"):
+            load_config("smoother", p)
 
 
 def test_dogleg_and_lm_reach_the_same_track(case, tmp_path):

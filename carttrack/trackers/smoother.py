@@ -110,9 +110,14 @@ def _ordering(n: int, frame_order: bool, velocities: bool = False) -> gtsam.Orde
 
 def optimizer_params(sc, ordering: gtsam.Ordering):
     """The gtsam optimizer class of one association round (``smoother.optimizer``) and
-    its parameters: at most ``smoother.max_lm_iterations`` iterations, relative and
-    absolute error tolerance 1e-4, the given elimination ``ordering`` (a chain: no
-    fill-in, no COLAMD per solve).
+    its parameters: at most ``smoother.max_lm_iterations`` iterations, relative error
+    tolerance ``smoother.optimizer_relative_tol`` (default 1e-3), absolute 1e-4, the
+    given elimination ``ordering`` (a chain: no fill-in, no COLAMD per solve). EM
+    re-linearises every round, so a round need not converge: on the speed sequence the
+    tolerance 1e-3 takes dogleg from 71 to 59 iterations, and the leave-one-video-out
+    errors stay within the accuracy rule of ``evaluation/results_tracker_speed.md``.
+    ``optimizer = "lm"`` with ``optimizer_relative_tol = 1e-4`` is the smoother before
+    this option (main at 0459487), step for step.
 
     ``dogleg`` (default): Powell's dogleg, gtsam's default trust region (initial radius
     1). Each iteration linearises and eliminates once; a rejected step only shrinks the
@@ -127,7 +132,7 @@ def optimizer_params(sc, ordering: gtsam.Ordering):
     else:
         raise ValueError(f"smoother.optimizer = {sc.optimizer!r}: expected 'dogleg' or 'lm'")
     params.setMaxIterations(sc.max_lm_iterations)
-    params.setRelativeErrorTol(1e-4)
+    params.setRelativeErrorTol(float(sc.optimizer_relative_tol))
     params.setAbsoluteErrorTol(1e-4)
     params.setOrdering(ordering)
     return cls, params
