@@ -168,9 +168,9 @@ class SmootherSection:
     robust: str = "cauchy"               # kernel on the unary factors: cauchy, huber, tukey or none
     robust_k: float = positive(2.0)  # kernel width, in standard deviations
     max_lm_iterations: int = at_least(1, 10)  # optimizer iterations per round (warm-started; the name is historical)
-    optimizer: str = "dogleg"            # batch smoother's optimizer of each round: dogleg (Powell's trust region, one
-                                         # elimination per iteration) or lm (Levenberg-Marquardt: each rejected step re-eliminates)
-    optimizer_relative_tol: float = between(1e-3, 0, 1, lo_open=True, hi_open=True)  # a round's optimizer stops when an iteration lowers the error by less than this fraction (main's smoother before dogleg: lm with 1e-4)
+    optimizer: str = "lm"                # batch smoother's optimizer of each round: lm (Levenberg-Marquardt: each rejected step
+                                         # re-eliminates) or dogleg (Powell's trust region, one elimination per iteration; faster)
+    optimizer_relative_tol: float = between(1e-4, 0, 1, lo_open=True, hi_open=True)  # a round's optimizer stops when an iteration lowers the error by less than this fraction (dogleg was measured with 1e-3)
     marginals: bool = True               # per-frame covariance from gtsam.Marginals
     min_heading_sigma_deg: float = 1.0   # floor of the between-factor heading std
     sequence_start: bool = True          # also start from the most likely candidate sequence (Viterbi) and keep

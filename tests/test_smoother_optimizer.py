@@ -1,5 +1,5 @@
-"""The batch smoother's optimizer (``smoother.optimizer``): gtsam's dogleg (default) or
-Levenberg-Marquardt, both reaching the same solution on a small synthetic store."""
+"""The batch smoother's optimizer (``smoother.optimizer``): gtsam's Levenberg-Marquardt
+(default) or dogleg, both reaching the same solution on a small synthetic store."""
 from __future__ import annotations
 
 import gtsam
@@ -26,11 +26,12 @@ def _ctx(ctx, tmp_path, text):
     return StoreContext(ctx.ref_pos_m, ctx.ref_heading_rad, ctx.calibration, p, ctx.seed)
 
 
-def test_default_is_dogleg_and_lm_is_accepted_and_others_are_not(tmp_path):
-    assert load_config("smoother").smoother.optimizer == "dogleg"
+def test_default_is_lm_and_dogleg_is_accepted_and_others_are_not(tmp_path):
+    sc = load_config("smoother").smoother
+    assert sc.optimizer == "lm" and sc.optimizer_relative_tol == 1e-4
     p = tmp_path / "smoother.toml"
-    p.write_text('[smoother]\noptimizer = "lm"\n')
-    assert load_config("smoother", p).smoother.optimizer == "lm"
+    p.write_text('[smoother]\noptimizer = "dogleg"\n')
+    assert load_config("smoother", p).smoother.optimizer == "dogleg"
     p.write_text('[smoother]\noptimizer = "gauss-newton"\n')
     with pytest.raises(ConfigError, match="optimizer"):
         load_config("smoother", p)
@@ -38,7 +39,7 @@ def test_default_is_dogleg_and_lm_is_accepted_and_others_are_not(tmp_path):
 
 def test_optimizer_params_follow_the_config(tmp_path):
     p = tmp_path / "smoother.toml"
-    p.write_text('[smoother]\nmax_lm_iterations = 7\n')
+    p.write_text('[smoother]\nmax_lm_iterations = 7\noptimizer = "dogleg"\noptimizer_relative_tol = 1e-3\n')
     sc = load_config("smoother", p).smoother
     cls, params = optimizer_params(sc, elimination_ordering(5))
     assert cls is gtsam.DoglegOptimizer and isinstance(params, gtsam.DoglegParams)
@@ -56,8 +57,9 @@ def test_optimizer_params_follow_the_config(tmp_path):
 
 def test_dogleg_and_lm_reach_the_same_track(case, tmp_path):
     store, ctx, tr, meas = case
-    dl = make_tracker("smoother", ctx).track(meas)
-    lm = make_tracker("smoother", _ctx(ctx, tmp_path, '[smoother]\noptimizer = "lm"\n')).track(meas)
+    dl = make_tracker("smoother", _ctx(ctx, tmp_path, '[smoother]\noptimizer = "dogleg"\n'
+                                                       'optimizer_relative_tol = 1e-3\n')).track(meas)
+    lm = make_tracker("smoother", ctx).track(meas)
     # the option is used: the two optimizers take other paths ...
     assert not np.array_equal(dl.pos_m, lm.pos_m)
     # ... to the same solution, and both track

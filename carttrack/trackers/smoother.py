@@ -20,8 +20,8 @@ likelihood, the between factors and a penalty on backward motion) goes on to
 local EM cannot leave that basin; the sequence has no start to lose.
 
 Data association, iterated from a start (``smoother.iterations`` rounds of: associate
-at the current estimate, optimise with gtsam's dogleg optimizer, or with
-Levenberg-Marquardt where ``smoother.optimizer = "lm"``: :func:`optimizer_params`):
+at the current estimate, optimise with gtsam's Levenberg-Marquardt, or with its
+dogleg optimizer where ``smoother.optimizer = "dogleg"``: :func:`optimizer_params`):
 
 * ``association = "em"`` (default): each frame gets one factor equal (up to a
   constant) to the responsibility-weighted sum of its candidates' Gaussian factors,
@@ -111,17 +111,19 @@ def _ordering(n: int, frame_order: bool, velocities: bool = False) -> gtsam.Orde
 def optimizer_params(sc, ordering: gtsam.Ordering):
     """The gtsam optimizer class of one association round (``smoother.optimizer``) and
     its parameters: at most ``smoother.max_lm_iterations`` iterations, relative error
-    tolerance ``smoother.optimizer_relative_tol`` (default 1e-3), absolute 1e-4, the
-    given elimination ``ordering`` (a chain: no fill-in, no COLAMD per solve). EM
-    re-linearises every round, so a round need not converge: on the speed sequence the
-    tolerance 1e-3 takes dogleg from 71 to 59 iterations, and the leave-one-video-out
-    errors stay within the accuracy rule of ``evaluation/results_tracker_speed.md``.
-    ``optimizer = "lm"`` with ``optimizer_relative_tol = 1e-4`` is the smoother before
-    this option (main at 0459487), step for step.
+    tolerance ``smoother.optimizer_relative_tol`` (default 1e-4), absolute 1e-4, the
+    given elimination ``ordering`` (a chain: no fill-in, no COLAMD per solve). The
+    defaults (``lm``, 1e-4) are the smoother before this option (main at 0459487), step
+    for step. EM re-linearises every round, so a round need not converge: on the speed
+    sequence the tolerance 1e-3 takes dogleg from 71 to 59 iterations, 1.2-1.35x faster
+    than ``lm``, within the accuracy rule of ``evaluation/results_tracker_speed.md``
+    before the metric odometry step; with that step (the default since) dogleg at 1e-3
+    costs video 4 without verification 0.311 -> 0.327 m and 3.5 -> 4.2 deg, outside the
+    rule, so it is not the default.
 
-    ``dogleg`` (default): Powell's dogleg, gtsam's default trust region (initial radius
+    ``dogleg``: Powell's dogleg, gtsam's default trust region (initial radius
     1). Each iteration linearises and eliminates once; a rejected step only shrinks the
-    radius and re-evaluates the error. ``lm``: Levenberg-Marquardt with gtsam's defaults
+    radius and re-evaluates the error. ``lm`` (default): Levenberg-Marquardt with gtsam's defaults
     (lambda 1e-5, factor 10), where each rejected step re-eliminates the damped system:
     on the 4,973-frame speed sequence 152 eliminations in 61 iterations (91 rejected
     steps) against dogleg's 71 (``evaluation/results_tracker_speed.md``)."""
