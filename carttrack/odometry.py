@@ -23,11 +23,12 @@ angles counter-clockwise, radians, wrapped to (-pi, pi]):
   Where ``dpos_m`` is known the direction is implied by it and ``dir_rad`` may be NaN.
 
 ``source`` says where it comes from: ``"visual"`` (:mod:`carttrack.geometry.odometry`),
-``"file:NAME"`` (a ``smooth`` CSV), ... The sigma of a visual metric displacement is
-calibrated against the labelled steps of the reference videos, so it already holds the
-labels' frame-to-frame jitter: the smoothers add the motion model's
-``jitter_sigma_m`` only to the displacements of the other sources
-(:data:`JITTER_INCLUDED_SOURCES`; :mod:`carttrack.trackers.motion`).
+``"file:NAME"`` (a ``smooth`` CSV), ... ``xy_sigma_holds_jitter`` says whether
+``sigma_xy_m`` was calibrated against labelled steps, so that it already holds the
+labels' frame-to-frame jitter (the visual metric step: its sigma is fitted on the
+reference videos' labelled steps); it is set by whoever made the sigma. The smoothers
+add the motion model's ``jitter_sigma_m`` only to the displacements without it
+(:mod:`carttrack.trackers.motion`).
 
 A step may carry any subset: rotation only (a gyro, or a standing cart seen by the
 camera), rotation and direction (visual odometry), rotation and displacement (wheel
@@ -42,9 +43,6 @@ import numpy as np
 
 from .angles import wrap_rad
 
-# sources whose metric displacement sigma is calibrated against labelled steps (it holds the labels' jitter)
-JITTER_INCLUDED_SOURCES = frozenset({"visual"})
-
 
 @dataclass(frozen=True)
 class Odometry:
@@ -55,8 +53,10 @@ class Odometry:
     dir_rad: np.ndarray          # (N,)
     sigma_dir_rad: np.ndarray    # (N,)
     source: str = ""
+    xy_sigma_holds_jitter: bool = False  # sigma_xy_m was calibrated against labelled steps (holds their jitter)
 
     def __post_init__(self):
+        object.__setattr__(self, "xy_sigma_holds_jitter", bool(self.xy_sigma_holds_jitter))
         n = len(self.dtheta_rad)
         for nm, shape in (("dtheta_rad", (n,)), ("sigma_theta_rad", (n,)), ("dpos_m", (n, 2)), ("sigma_xy_m", (n,)),
                           ("dir_rad", (n,)), ("sigma_dir_rad", (n,))):
@@ -94,12 +94,6 @@ class Odometry:
     @property
     def has_displacement(self) -> np.ndarray:
         return np.isfinite(self.dpos_m[:, 0])
-
-    @property
-    def xy_sigma_holds_jitter(self) -> bool:
-        """Whether ``sigma_xy_m`` already holds the labels' frame-to-frame jitter (a sigma
-        calibrated against labelled steps: :data:`JITTER_INCLUDED_SOURCES`)."""
-        return self.source in JITTER_INCLUDED_SOURCES
 
     @property
     def has_direction(self) -> np.ndarray:

@@ -434,7 +434,8 @@ def pairs_component(pairs: list[tuple[Measurements, Video]], verify: bool) -> Co
             for f in ODOMETRY_FIELDS:
                 arrays[f"p{i}_odometry_{f}"] = getattr(od, f)
         meta.append({"video": int(v.video_id), "source": m.source, "evidence": ev is not None,
-                     "odometry": None if od is None else od.source})
+                     "odometry": None if od is None else od.source,
+                     "odometry_xy_sigma_holds_jitter": None if od is None else od.xy_sigma_holds_jitter})
     return Component({"pairs": meta, "verify": bool(verify)}, arrays)
 
 
@@ -456,7 +457,10 @@ def pairs_from_component(comp: Component, reference: list[Video], where=None) ->
         if p.get("odometry") is not None:
             from .odometry import Odometry
             _need(where, "calibration", a, [f"p{i}_odometry_{f}" for f in ODOMETRY_FIELDS])
-            od = Odometry(*(a[f"p{i}_odometry_{f}"] for f in ODOMETRY_FIELDS), source=str(p["odometry"]))
+            # maps written before the flag was stored: only visual odometry's sigma was calibrated on labels
+            held = p.get("odometry_xy_sigma_holds_jitter")
+            od = Odometry(*(a[f"p{i}_odometry_{f}"] for f in ODOMETRY_FIELDS), source=str(p["odometry"]),
+                          xy_sigma_holds_jitter=(p["odometry"] == "visual") if held is None else bool(held))
         try:
             m = Measurements(tuple(v.names), *(a[f"p{i}_{f}"] for f in _MEAS_FIELDS), a.get(f"p{i}_cov"),
                              a.get(f"p{i}_ref_index"), str(p.get("source", "")), ev, od)

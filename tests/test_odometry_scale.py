@@ -13,9 +13,10 @@ import pytest
 from carttrack.config import OdometryConfig, OdometrySection, load_config
 from carttrack.errors import ConfigError
 from carttrack.geometry.camera import PinholeCamera, raw_yaw_rad
+from carttrack.geometry.floor import floor_basis, floor_displacement, trimmed_height
 from carttrack.geometry.odometry import (EMPTY, FULL, R_FEW_INLIERS, R_FULL, R_NO_PARALLAX, R_STATIC, ROTATION, S_FEW_FLOOR, S_FLOOR,
                                          S_NO_STEP, S_OFF, S_STANDING, S_UNCALIBRATED, OdometryCalibration, ScaleCalibration,
-                                         SigmaModel, VisualOdometry, floor_basis, floor_displacement, trimmed_height)
+                                         SigmaModel, VisualOdometry)
 
 CAM = PinholeCamera(focal_px=140.0)
 
@@ -189,9 +190,13 @@ def test_a_calibrated_visual_displacement_gets_no_second_label_jitter():
     nan = np.full(n, np.nan)
     dpos = np.array([[np.nan, np.nan], [0.2, 0.01], [0.0, 0.0]])
     sig = np.array([np.nan, 0.02, 0.005])
-    vis = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "visual"), n)
+    vis = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "visual", xy_sigma_holds_jitter=True), n)
     ext = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "file:odo.csv"), n)
     assert vis[1].xy_holds_jitter and not ext[1].xy_holds_jitter
+    # the flag is the measurement's, not its source's name: a user's labelled-calibrated sigma may say so
+    own = odometry_steps(Odometry(nan, nan, dpos, sig, nan, nan, "file:odo.csv", xy_sigma_holds_jitter=True), n)
+    assert own[1].xy_holds_jitter
+    assert not Odometry(nan, nan, dpos, sig, nan, nan, "visual").xy_sigma_holds_jitter
     cfg = replace(MotionConfig(), odometry_outlier_prob=0.0)
     mm = CartMotionModel(cfg, math.radians(0.5))
     dt = 1.0 / 3.0

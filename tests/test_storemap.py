@@ -649,6 +649,31 @@ def test_calibration_pairs_with_odometry_round_trip():
     np.testing.assert_array_equal(back.odometry.dtheta_rad, od.dtheta_rad)
     np.testing.assert_array_equal(back.odometry.sigma_dir_rad, od.sigma_dir_rad)
     assert back.odometry.source == "vo" and bv is v
+    assert not back.odometry.xy_sigma_holds_jitter
+
+
+def test_calibration_pairs_keep_whether_the_odometry_sigma_holds_the_label_jitter():
+    """The flag travels with the map; a map written before it was stored falls back to
+    the rule then in force (only visual odometry's sigma was calibrated on labels)."""
+    from carttrack.data import Video
+    from carttrack.measurement import Measurements
+    from carttrack.odometry import Odometry
+    from carttrack.storemap import Component, pairs_component, pairs_from_component
+    n = 3
+    v = Video(2, [f"2L{i:06d}.jpg" for i in range(n)], np.arange(n), [], np.zeros((n, 2)), np.zeros(n))
+    nan = np.full(n, np.nan)
+    dpos = np.array([[np.nan, np.nan], [0.2, 0.0], [0.1, 0.0]])
+    for source, held in (("visual", True), ("vo", True), ("visual", False), ("vo", False)):
+        od = Odometry(nan, nan, dpos, np.r_[np.nan, 0.02, 0.02], nan, nan, source, xy_sigma_holds_jitter=held)
+        m = Measurements(tuple(v.names), np.arange(n) / 3.0, np.zeros((n, 2, 2)), np.zeros((n, 2)),
+                         np.ones((n, 2)), np.ones((n, 2), bool), None, np.zeros((n, 2), int), "retrieval:x", None, od)
+        comp = pairs_component([(m, v)], verify=False)
+        (back, _), = pairs_from_component(Component(comp.meta, comp.arrays), [v])
+        assert back.odometry.xy_sigma_holds_jitter is held
+        old = {**comp.meta, "pairs": [{k: x for k, x in comp.meta["pairs"][0].items()
+                                        if k != "odometry_xy_sigma_holds_jitter"}]}
+        (back, _), = pairs_from_component(Component(old, comp.arrays), [v])
+        assert back.odometry.xy_sigma_holds_jitter is (source == "visual")
 
 
 def test_batch_passes_the_covariance_setting_to_the_runner(monkeypatch):
