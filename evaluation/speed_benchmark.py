@@ -768,6 +768,10 @@ def reference_cache(ds, cache: Path, video_id: int, dest: Path, geometry: bool =
     ctx = store_context("cnn", refs, dest, 10, geometry=geo, odometry=vo, localizer_options=opts)
     make_tracker(tracker, ctx)
     fit_covariance_calibration(tracker, ctx, dest)
+    if vo is not None:
+        # the odometry sigmas and metric scale on the whole reference set, as the query's odometry
+        # uses them (the calibration pairs above use the leave-one-out subsets): from the references alone
+        vo.calibration(refs)
     # the image-digest memo as the runs that made these artifacts would leave it: the reference
     # images only (this process knows every video's digests from the source cache; the query is new)
     from carttrack.cache import digest_memo_path, flush_digest_memos, release_digest_memo

@@ -273,3 +273,28 @@ def test_steps_are_cached_on_disk_and_read_back_without_matching(scene, calibrat
     # another config (other sigmas) is another entry: computed, not read
     with pytest.raises(pytest.fail.Exception, match="matched again"):
         VisualOdometry(small_config(coverage=0.9), cache).steps(query, ref)
+
+
+def test_threaded_pairs_equal_one_thread(scene, calibrated, monkeypatch):
+    """Frame pairs matched side by side (ODOMETRY_THREADS, contiguous chunks) give the arrays
+    one thread gives, floor fits at several pitches included; the timing counts every pair."""
+    import carttrack.geometry.odometry as odo_mod
+    _, ref, query = scene
+    vo, _, _ = calibrated
+    cam = vo.camera(ref)
+    fs = vo.store.video_features(query)
+    n = len(query)
+    pairs = np.column_stack([np.arange(n - 1), np.arange(1, n)])
+    monkeypatch.setattr(odo_mod, "MIN_PAIRS_PER_THREAD", 1)
+    need = vo.pair_section.min_matches
+    matched = sum(len(fs.get(a)[0]) >= need and len(fs.get(b)[0]) >= need for a, b in pairs.tolist())
+    out = {}
+    for threads in (1, 2):
+        monkeypatch.setattr(odo_mod, "ODOMETRY_THREADS", threads)
+        fresh = VisualOdometry(small_config(), None, store=vo.store)
+        out[threads] = fresh.raw_steps(fs, query.t_s, pairs, cam, vo.pitch_grid_rad())
+        assert fresh.timing["pairs"] == matched > 0
+    status = out[1][2]
+    assert (status == odo_mod.OK).any() and np.isfinite(out[1][6]).any()
+    for a, b in zip(out[1], out[2]):
+        np.testing.assert_array_equal(a, b)

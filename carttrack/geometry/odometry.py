@@ -68,6 +68,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import time
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, fields
@@ -101,6 +102,8 @@ S_FLOOR, S_STANDING, S_FEW_FLOOR, S_NO_STEP, S_OFF, S_UNCALIBRATED = range(6)
 SCALE_REASONS = {S_FLOOR: "floor plane", S_STANDING: "standing (zero)", S_FEW_FLOOR: "too few floor inliers",
                  S_NO_STEP: "empty step", S_OFF: "metric step off", S_UNCALIBRATED: "scale not calibrated"}
 CALIBRATION_VERSION = 3
+ODOMETRY_THREADS = 2  # frame pairs matched side by side by VisualOdometry.raw_steps (same results as one)
+MIN_PAIRS_PER_THREAD = 64  # fewer pairs per thread: one thread
 MIN_CALIBRATION_SAMPLES = 20
 
 
@@ -326,10 +329,13 @@ class VisualOdometry:
         floor_inl = np.zeros((m, len(pitches)), np.int32)
         Ki = camera.inverse_matrix
         thr = o.floor_threshold_px / camera.focal_px
-        rs: dict[int, np.ndarray] = {}  # RootSIFT of the frames of the current pair
-        # one BLAS thread: a 300 x 300 product gains nothing from threads and loses up to 30x on busy cores
-        with one_blas_thread():
-            for j, (a, b) in enumerate(pairs.tolist()):
+
+        def chunk(lo: int, hi: int) -> dict:
+            """Pairs ``lo:hi`` into the arrays (disjoint rows per chunk); its timing."""
+            timing = defaultdict(float)
+            rs: dict[int, np.ndarray] = {}  # RootSIFT of the frames of the current pair
+            for j in range(lo, hi):
+                a, b = int(pairs[j, 0]), int(pairs[j, 1])
                 ka, da = fs.get(a)
                 kb, db = fs.get(b)
                 if len(ka) < sec.min_matches or len(kb) < sec.min_matches:
@@ -339,9 +345,9 @@ class VisualOdometry:
                 iq, ir = ratio_matches(rs[b] @ rs[a].T, sec.ratio)
                 t1 = time.perf_counter()
                 g = two_view(ka[ir], kb[iq], camera, sec)
-                self.timing["match_s"] += t1 - t0
-                self.timing["geometry_s"] += time.perf_counter() - t1
-                self.timing["pairs"] += 1
+                timing["match_s"] += t1 - t0
+                timing["geometry_s"] += time.perf_counter() - t1
+                timing["pairs"] += 1
                 matches[j], inliers[j], status[j] = g.matches, g.inliers, g.status
                 yaw[j], bear[j] = g.raw_yaw_rad, g.raw_bearing_rad
                 if pitches and g.status in (OK, NO_PARALLAX):
@@ -352,7 +358,25 @@ class VisualOdometry:
                         f, r, ni = floor_displacement(rr, rq, g.raw_yaw_rad, pitch, thr, o.floor_min_tan_down)
                         floor[j, k] = f, camera.lateral_sign * r
                         floor_inl[j, k] = ni
-                    self.timing["floor_s"] += time.perf_counter() - t2
+                    timing["floor_s"] += time.perf_counter() - t2
+            return timing
+
+        # pairs are independent (USAC is seeded per call), so contiguous chunks run side by side
+        # (OpenCV and BLAS release the GIL): the same arrays as one thread (test). One BLAS thread
+        # (a process-wide setting, set here once): a 300 x 300 product gains nothing from threads and
+        # loses up to 30x on busy cores
+        n_threads = max(1, min(ODOMETRY_THREADS, os.cpu_count() or 1, m // MIN_PAIRS_PER_THREAD))
+        bounds = np.linspace(0, m, n_threads + 1).astype(int)
+        with one_blas_thread():
+            if n_threads == 1:
+                timings = [chunk(0, m)]
+            else:
+                from concurrent.futures import ThreadPoolExecutor
+                with ThreadPoolExecutor(n_threads) as pool:
+                    timings = list(pool.map(chunk, bounds[:-1], bounds[1:]))
+        for tm in timings:
+            for key, value in tm.items():
+                self.timing[key] += value
         t = np.asarray(t_s, float)
         dt = t[pairs[:, 1]] - t[pairs[:, 0]] if m else np.zeros(0)
         return matches, inliers, status, yaw, bear, dt, floor, floor_inl
