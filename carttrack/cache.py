@@ -267,6 +267,95 @@ def load_npz(path: str | Path, require_checksum: bool = False) -> dict[str, np.n
     return out
 
 
+def npz_member_layout(path: str | Path, key: str, zf: zipfile.ZipFile | None = None) -> tuple[int, tuple, np.dtype]:
+    """Where array ``key`` of an uncompressed ``.npz`` (what ``np.savez`` writes) lies
+    in the file: ``(offset of its data, shape, dtype)``. ``ValueError`` when the member
+    is compressed, not a plain C-ordered array or its headers are damaged; ``KeyError``
+    when it is absent."""
+    own = zf is None
+    zf = zipfile.ZipFile(path) if own else zf
+    try:
+        info = zf.getinfo(f"{key}.npy")
+    finally:
+        if own:
+            zf.close()
+    if info.compress_type != zipfile.ZIP_STORED:
+        raise ValueError(f"member {key} is compressed")
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)
+        if local[:4] != b"PK\x03\x04":
+            raise ValueError("bad local file header")
+        name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+            np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(f)
+        if fortran or dtype.hasobject:
+            raise ValueError(f"member {key} is not a plain C-ordered array")
+        offset = f.tell()
+    if offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize > info.header_offset + 30 + name_len + \
+            extra_len + info.file_size:
+        raise ValueError(f"member {key} is shorter than its header says")
+    return offset, tuple(int(x) for x in shape), dtype
+
+
+STREAM_CHUNK_BYTES = 8 << 20  # what check_npz_streaming reads at a time
+
+
+def check_npz_streaming(path: str | Path, load: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """The checksum of a cache entry written by :func:`atomic_save_npz`, checked by
+    streaming its members' bytes from the file (``os.pread``, ``STREAM_CHUNK_BYTES`` at a
+    time): the same verdict as :func:`load_npz` without holding the arrays, so a large
+    entry that is then read row by row never sits in memory whole. Returns the members
+    named in ``load`` (small ones: names, offsets) as arrays. Raises
+    :class:`CorruptCacheEntry` for every kind of damage (and for an entry without a
+    checksum: its content could not be trusted without loading it); an entry with a
+    compressed member is checked by :func:`load_npz` instead."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            keys = sorted(n[:-4] for n in zf.namelist() if n.endswith(".npy"))
+            if CHECKSUM_KEY not in keys:
+                raise CorruptCacheEntry(f"{path}: cache entry has no checksum")
+            if any(zf.getinfo(f"{k}.npy").compress_type != zipfile.ZIP_STORED for k in keys):
+                out = load_npz(path, require_checksum=True)
+                return {k: out[k] for k in load}
+            with zf.open(f"{CHECKSUM_KEY}.npy") as f:
+                digest = str(np.lib.format.read_array(f, allow_pickle=False))
+            layout = {k: npz_member_layout(path, k, zf) for k in keys if k != CHECKSUM_KEY}
+            loaded = {}
+            for k in load:
+                with zf.open(f"{k}.npy") as f:
+                    loaded[k] = np.lib.format.read_array(f, allow_pickle=False)
+    except FileNotFoundError:
+        raise
+    except CorruptCacheEntry:
+        raise
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+        raise CorruptCacheEntry(f"{path}: damaged cache entry ({type(e).__name__}: {e})") from None
+    h = hashlib.sha256()
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        for k in sorted(layout):
+            offset, shape, dtype = layout[k]
+            h.update(f"{k}\0{dtype.str}\0{shape}\0".encode())
+            left = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            pos = offset
+            while left > 0:
+                buf = os.pread(fd, min(left, STREAM_CHUNK_BYTES), pos)
+                if not buf:
+                    raise CorruptCacheEntry(f"{path}: damaged cache entry (member {k} is truncated)")
+                h.update(buf)
+                pos += len(buf)
+                left -= len(buf)
+    finally:
+        os.close(fd)
+    if h.hexdigest() != digest:
+        raise CorruptCacheEntry(f"{path}: cache entry fails its checksum")
+    return loaded
+
+
 _warned: set[str] = set()
 
 

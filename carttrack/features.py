@@ -20,7 +20,7 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
-from .cache import (CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, stable_hash,
+from .cache import (CorruptCacheEntry, OutputError, atomic_save_npz, file_sha256, hash_files, load_npz, npz_member_layout, stable_hash,
                     use_digest_memo, warn_once)
 from .errors import DataError
 
@@ -358,23 +358,5 @@ class FeatureStore:
 def npz_member_memmap(path: Path, key: str) -> np.ndarray:
     """A read-only ``np.memmap`` of array ``key`` of an uncompressed ``.npz`` (what
     ``np.savez`` writes); ``ValueError`` when the member is compressed or not C-ordered."""
-    import zipfile
-    with zipfile.ZipFile(path) as zf:
-        info = zf.getinfo(f"{key}.npy")
-        if info.compress_type != zipfile.ZIP_STORED:
-            raise ValueError(f"member {key} is compressed")
-    with open(path, "rb") as f:
-        f.seek(info.header_offset)
-        local = f.read(30)
-        if local[:4] != b"PK\x03\x04":
-            raise ValueError("bad local file header")
-        name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
-        f.seek(info.header_offset + 30 + name_len + extra_len)
-        version = np.lib.format.read_magic(f)
-        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
-            np.lib.format.read_array_header_2_0
-        shape, fortran, dtype = read_header(f)
-        if fortran or dtype.hasobject:
-            raise ValueError(f"member {key} is not a plain C-ordered array")
-        offset = f.tell()
+    offset, shape, dtype = npz_member_layout(path, key)
     return np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=tuple(shape))

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from ..config import LocalFeatureSection
-from ..cache import atomic_save_npz, load_npz, stable_hash, use_digest_memo
+from ..cache import atomic_save_npz, check_npz_streaming, load_npz, stable_hash, use_digest_memo
 from ..errors import DataError
 from ..features import IMAGE_SIZE_WH, images_key, npz_member_memmap
 
@@ -249,6 +249,10 @@ class LocalFeatureStore:
         path = self.folder() / f"{key}.npz" if self.cache_dir is not None else None
         out = None
         if path is not None and path.is_file():
+            out = self._read_entry(path, names)
+            if out is not None:
+                self._memo[key] = out
+                return out
             try:
                 z = load_npz(path)
                 if list(z["names"]) == names:
@@ -266,6 +270,29 @@ class LocalFeatureStore:
             out = self._mapped(path, out)
         self._memo[key] = out
         return out
+
+    @staticmethod
+    def _read_entry(path: Path, names: list[str]) -> LocalFeatureSet | None:
+        """The entry's features read row by row from its file (:class:`FileRows`), its
+        checksum checked by streaming the file (:func:`~carttrack.cache.check_npz_streaming`:
+        the keypoints and descriptors are never loaded whole); None when the entry cannot
+        be read so (damaged, another image list, no checksum, compressed): the caller then
+        loads it whole (which also tells damage from an old format)."""
+        try:
+            z = check_npz_streaming(path, load=("names", "offsets"))
+            offsets = np.asarray(z["offsets"])
+            if [str(n) for n in z["names"]] != names or offsets.shape != (len(names) + 1,):
+                return None
+            kp = npz_member_rows(path, "keypoints_px")
+            desc = npz_member_rows(path, "descriptors")
+        except (OSError, ValueError, KeyError):
+            return None
+        if (kp.shape[1:] != (2,) or desc.shape[1:] != (DESCRIPTOR_DIM,) or kp.dtype != np.float32
+                or desc.dtype != np.uint8 or len(kp) != len(desc) or int(offsets[-1]) != len(kp)
+                or int(offsets[0]) != 0 or np.any(np.diff(offsets) < 0)):
+            return None
+        log.info("local features from cache %s (checked, read on demand)", path)
+        return LocalFeatureSet(tuple(names), offsets.astype(np.int64, copy=False), kp, desc)
 
     @staticmethod
     def _mapped(path: Path, fs: LocalFeatureSet) -> LocalFeatureSet:
