@@ -303,11 +303,11 @@ class Verifier:
                     z = load_npz(path)
                     tab = PairTable(*(z[f] for f in PairTable.FIELDS))
                     if tab.inliers.shape == (len(meas), k):
-                        for i in range(len(meas)):
-                            for j in range(k):
-                                if meas.valid[i, j] and tab.status[i, j] >= 0:
-                                    self._memo[(meas.names[i], cand[i, j])] = PairGeometry(
-                                        *(getattr(tab, f)[i, j].item() for f in PairTable.FIELDS))
+                        # every computed pair into the memo: the columns as Python lists once (what .item() gives)
+                        cols = [getattr(tab, f).tolist() for f in PairTable.FIELDS]
+                        names, cand_l = meas.names, cand.tolist()
+                        for i, j in zip(*np.nonzero(np.asarray(meas.valid)[:, :k] & (tab.status >= 0))):
+                            self._memo[(names[i], cand_l[i][j])] = PairGeometry(*(c[i][j] for c in cols))
                         return tab
                 except (OSError, ValueError, KeyError):
                     log.warning("unreadable verification cache %s: recomputing", path)
