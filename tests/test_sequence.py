@@ -211,3 +211,43 @@ def test_smoother_recovers_from_a_lost_pf_start(tmp_path, association):
     out = make_tracker("smoother", ctx).track(meas)
     err = np.hypot(*(out.pos_m - tr.pos_m).T)
     assert np.median(err) < 0.4 and np.percentile(err[120:], 90) < 1.0, (association, out.extra["start"])
+
+
+def test_sequence_transitions_do_not_depend_on_the_block_or_a_reused_buffer(monkeypatch):
+    """The Viterbi's transitions are written block by block into one reused buffer
+    (:func:`carttrack.trackers.sequence._transitions` with ``out``): a buffer full of
+    NaN gives the same array as a fresh one (every entry written, -inf where a frame has
+    no predecessor that far back), and small blocks give the same path as one block, with
+    and without odometry (partly missing) and with a gap in time."""
+    from carttrack.odometry import Odometry
+    from carttrack.trackers import sequence as seq
+    rng = np.random.default_rng(3)
+    n, k = 90, 4
+    t = np.arange(n) / 3.0
+    t[50:] += 20.0  # a gap
+    cp = rng.normal(0, 2.0, (n, k, 2)) + (0.3 * np.arange(n))[:, None, None]
+    ch = rng.uniform(-np.pi, np.pi, (n, k))
+    meas = meas_from(t, cp, ch, np.sort(rng.uniform(0.8, 0.95, (n, k)), axis=1)[:, ::-1])
+    terms = model().prepare(meas)
+    dth = np.r_[np.nan, rng.normal(0, 0.1, n - 1)]
+    dth[rng.random(n) < 0.2] = np.nan
+    e = Odometry.empty(n)
+    od = Odometry(dth, np.where(np.isnan(dth), np.nan, 0.05), e.dpos_m, e.sigma_xy_m, e.dir_rad, e.sigma_dir_rad)
+    args = (terms, t, MotionConfig(), 0.05, -math.log(600 * 2 * math.pi))
+    for kw in ({}, {"odometry": od}):
+        whole = candidate_sequence(*args, **kw)
+        with monkeypatch.context() as m:
+            m.setattr(seq, "BLOCK", 7)
+            assert np.array_equal(candidate_sequence(*args, **kw), whole)
+    # the buffer path against a fresh array, for the first block (rows without predecessors) and a later one
+    mvar = np.full((n, 1), 1.0 / terms.inv_sp2), np.full((n, 1), 1.0 / terms.inv_sh2)
+    c_out = np.concatenate([[0.0], np.cumsum(terms.logfloor * terms.power)])
+    for b0, b1 in ((1, 30), (30, 61)):
+        targs = (terms, t, b0, b1, 10, MotionConfig(), 0.0, *mvar, c_out, math.log1p(-0.05), -9.0)
+        fresh = seq._transitions(*targs)
+        buf = np.full((10, 40, k, k), np.nan)
+        got = seq._transitions(*targs, out=buf)
+        assert got.shape == (10, b1 - b0, k, k) and not np.isnan(got).any()
+        assert np.array_equal(got, fresh)
+        if b0 == 1:
+            assert np.isneginf(got[9, :9]).all() and np.isfinite(got[9, 9:]).all()

@@ -176,7 +176,8 @@ class ParticleFilter:
         resample = SystematicResampler(legacy_stream(int(rng.integers(0, 2 ** 32))))
         steps = odometry_steps(meas.odometry, n)
         X = self.initiator.initial(terms, rng=rng, meas=meas)
-        logw = np.full(P, log_p)
+        flat_logw = np.full(P, log_p)  # the weights after a resampling (never written in place: shared)
+        logw = flat_logw
         trig = np.empty((P, 2))  # (cos, sin) of the particles' headings, for the likelihood and the output
         for i in range(n):
             dt = dts[i]
@@ -218,8 +219,9 @@ class ParticleFilter:
                 gap = False
             stats.add(i, X, w, None if reseeded[i] else trig)  # a re-seed changed the particles
             if reseeded[i] or ess < pc.resample_ess_frac * P:
-                X = X[resample(w)]
-                logw = np.full(P, log_p)
+                # ``take`` along the rows: the same particles as ``X[idx]``, ~10x faster for (P, 4)
+                X = X.take(resample(w), axis=0)
+                logw = flat_logw
             else:
                 logw = np.log(np.maximum(w, 1e-300))
         stats.flush()
@@ -241,7 +243,7 @@ class ParticleFilter:
         0.70 m with survivors drawn by their prior weights), so it stays, stated here."""
         P = len(X)
         lw = logw + ll
-        X = X[resample(np.exp(lw - lw.max()))]
+        X = X.take(resample(np.exp(lw - lw.max())), axis=0)
         repl = rng.choice(P, n_new, replace=False)
         X[repl] = self.initiator.reseed(terms, i, n_new, rng)
         lw = self._log_weight(terms, i, X[:, :2], X[:, 2])

@@ -93,14 +93,19 @@ def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig,
         odo = (np.cumsum(np.where(known, odometry.dtheta_rad, 0.0)),
                np.cumsum(np.where(known, odometry.sigma_theta_rad, 0.0) ** 2), np.cumsum(~known),
                float(motion.odometry_outlier_prob))
+    # one transition buffer for every block: a fresh (skip, BLOCK, K, K) array per block costs its
+    # page faults each time (8 MB for K = 10), more than filling it
+    buf = np.empty((skip, min(BLOCK, n - 1), kk, kk))
     for b0 in range(1, n, BLOCK):
         b1 = min(b0 + BLOCK, n)
         trans = _transitions(terms, t, b0, b1, skip, motion, min_heading_sigma_rad, mvar_pos, mvar_h, c_out,
-                             log_keep, log_break, odo)
+                             log_keep, log_break, odo, out=buf)
         for b in range(b0, b1):
             m = min(skip, b)
-            a = b - np.arange(1, m + 1)                                         # (m,) earlier frames
-            tot = (score[a][..., None] + trans[:m, b - b0]).reshape(-1, kk)     # over (offset, candidate)
+            # (m,) earlier frames b-1, b-2, ..., b-m: score[a] as a reversed slice (the same rows as
+            # the index array b - arange(1, m + 1), without a gather)
+            a = b - np.arange(1, m + 1)
+            tot = (score[b - 1::-1][:m, :, None] + trans[:m, b - b0]).reshape(-1, kk)  # over (offset, candidate)
             j = np.argmax(tot, axis=0)
             cand = tot[j, cols] + e_in[b]
             better = cand > score[b]
@@ -117,14 +122,19 @@ def candidate_sequence(terms: FrameTerms, t_s: np.ndarray, motion: MotionConfig,
 
 def _transitions(terms: FrameTerms, t: np.ndarray, b0: int, b1: int, skip: int, motion: MotionConfig,
                  min_heading_sigma_rad: float, mvar_pos, mvar_h, c_out, log_keep: float,
-                 log_break: float, odo=None) -> np.ndarray:
+                 log_break: float, odo=None, out: np.ndarray | None = None) -> np.ndarray:
     """Transition log-densities into frames [b0, b1) from each of their ``skip``
     predecessors, (skip, b1 - b0, K_prev, K) (-inf before the first frame), including
-    the outlier floors of the frames skipped in between."""
+    the outlier floors of the frames skipped in between. ``out``: a buffer of at least
+    (skip, b1 - b0, K, K) to write them into (its first ``b1 - b0`` frames are returned)."""
     kk = terms.valid.shape[1]
-    out = np.full((skip, b1 - b0, kk, kk), -np.inf)
+    if out is None:
+        out = np.empty((skip, b1 - b0, kk, kk))
+    out = out[:, :b1 - b0]
     for off in range(1, skip + 1):
         bs = np.arange(max(b0, off), b1)
+        if max(b0, off) > b0:  # frames without a predecessor this far back
+            out[off - 1, :max(b0, off) - b0] = -np.inf
         if len(bs) == 0:
             continue
         dts = np.round(t[bs] - t[bs - off], 3)
@@ -132,16 +142,29 @@ def _transitions(terms: FrameTerms, t: np.ndarray, b0: int, b1: int, skip: int, 
         sig = np.array([between_sigmas(float(d), motion, min_heading_sigma_rad) for d in uniq])[inv]  # (M, 3)
         pa, pb = terms.pos_m[bs - off], terms.pos_m[bs]
         ha, hb = terms.heading_rad[bs - off], terms.heading_rad[bs]
-        d = pb[:, None, :, :] - pa[:, :, None, :]                               # (M, K_prev, K, 2)
+        # the step (M, K_prev, K) per coordinate (contiguous, not the strided halves of one (..., 2) array)
+        dx = pb[:, None, :, 0] - pa[:, :, None, 0]
+        dy = pb[:, None, :, 1] - pa[:, :, None, 1]
         c, sn = np.cos(ha)[..., None], np.sin(ha)[..., None]
-        fwd = c * d[..., 0] + sn * d[..., 1]
-        lat = -sn * d[..., 0] + c * d[..., 1]
+        fwd = c * dx + sn * dy
+        lat = -sn * dx + c * dy
         dh = wrap_rad(hb[:, None, :] - ha[:, :, None])
         mp = mvar_pos[bs - off][..., None] + mvar_pos[bs][:, None, :]
         vp = sig[:, 0, None, None] ** 2 + mp
         vl = sig[:, 1, None, None] ** 2 + mp
         vh = sig[:, 2, None, None] ** 2 + mvar_h[bs - off][..., None] + mvar_h[bs][:, None, :]
-        lg = -0.5 * (fwd * fwd / vp + lat * lat / vl + dh * dh / vh) - 0.5 * (np.log(vp * vl * vh) + 3 * LOG2PI)
+        # -0.5 * (fwd^2 / vp + lat^2 / vl + dh^2 / vh) - 0.5 * (log(vp vl vh) + 3 log 2 pi), the same
+        # operations in the same order, in place (the position part is kept for the odometry's mixture)
+        q_pos = fwd * fwd
+        q_pos /= vp
+        tmp = lat * lat
+        tmp /= vl
+        q_pos += tmp
+        lg = dh * dh
+        lg /= vh
+        lg += q_pos
+        lg *= -0.5
+        lg -= 0.5 * (np.log(vp * vl * vh) + 3 * LOG2PI)
         if odo is not None:
             csum, cvar, cmiss, q = odo
             span = (cmiss[bs] - cmiss[bs - off]) == 0                            # (M,) every step measured
@@ -149,13 +172,16 @@ def _transitions(terms: FrameTerms, t: np.ndarray, b0: int, b1: int, skip: int, 
                 mh = mvar_h[bs - off][..., None] + mvar_h[bs][:, None, :]
                 vo = (cvar[bs] - cvar[bs - off])[:, None, None] + mh
                 r = wrap_rad(dh - (csum[bs] - csum[bs - off])[:, None, None])
-                l_pos = -0.5 * (fwd * fwd / vp + lat * lat / vl) - 0.5 * (np.log(vp * vl) + 2 * LOG2PI)
+                l_pos = -0.5 * q_pos - 0.5 * (np.log(vp * vl) + 2 * LOG2PI)
                 l_odo = -0.5 * r * r / vo - 0.5 * (np.log(vo) + LOG2PI)
                 l_blind = -0.5 * dh * dh / vh - 0.5 * (np.log(vh) + LOG2PI)
                 mixed = l_pos + (np.logaddexp(math.log1p(-q) + l_odo, math.log(q) + l_blind) if q > 0 else l_odo)
                 lg = np.where(span[:, None, None], mixed, lg)
         skipped = (c_out[bs] - c_out[bs - off + 1])[:, None, None]
-        out[off - 1, bs - b0] = np.logaddexp(log_keep + lg, log_break) + skipped
+        lg += log_keep
+        dst = out[off - 1, bs[0] - b0:]
+        np.logaddexp(lg, log_break, out=dst)
+        dst += skipped
     return out
 
 
