@@ -177,3 +177,47 @@ def test_tracker_speed_lovo_rule_verdict():
     assert not ok and "FAIL" in row
     ok, row = verdict({"0": [0.3, 2.0], "1": [0.2, 1.1], "all": [0.25, 1.551]})     # orientation +0.051 deg
     assert not ok and "FAIL" in row
+
+
+def test_smoother_motion_graph_is_built_once_unless_the_odometry_gate_is_on(tmp_path):
+    """With odometry and the gate off (``motion.odometry_gate_sigmas = 0``, the default)
+    the smoother's motion graph does not depend on the estimate: one graph, every
+    odometry factor in it, also for the objective (``gate=False``). With the gate on it
+    is rebuilt per estimate: a wrong estimate loses factors the true one keeps, and
+    ``consistent`` is the motion model's gate."""
+    import dataclasses
+
+    from simulate import simulate_odometry
+
+    from carttrack.trackers.smoother import relative_pose
+    store = make_store()
+    rng = np.random.default_rng(8)
+    truth = simulate_trajectory(store, 120, rng)
+    meas = simulate_measurements(truth, store, rng)
+    od, _ = simulate_odometry(truth, np.random.default_rng(2), outlier_prob=0.1)
+    meas = dataclasses.replace(meas, odometry=od)
+    est = np.column_stack([truth.pos_m, truth.heading_rad])
+    wrong = est + np.random.default_rng(3).normal(0, [0.5, 0.5, 0.5], est.shape)
+    ctx = store_context(store)
+    cfg_file = tmp_path / "gate.toml"
+    cfg_file.write_text("[motion]\nodometry_gate_sigmas = 2.0\n")
+    sizes = {}
+    for gated, c in ((False, ctx), (True, dataclasses.replace(ctx, config_path=cfg_file))):
+        tr = make_tracker("smoother", c)
+        fac = tr.factors(meas, tr.model.prepare(meas))
+        fac.speeds_from(est)
+        n_odo = sum(s is not None for s in fac.steps)
+        assert n_odo > 100
+        every = fac.motion_graph(est, gate=False)
+        assert every.size() == len(meas) - 1 + n_odo
+        a, b = fac.motion_graph(est), fac.motion_graph(wrong)
+        if not gated:
+            assert a is b is every
+        else:
+            assert a is not b and b.size() < a.size() <= every.size()
+            for i in range(1, len(meas)):
+                if fac.steps[i] is not None:
+                    assert fac.consistent(i, wrong) == tr.motion.odometry_consistent(
+                        fac.steps[i], relative_pose(wrong[i - 1], wrong[i]))
+        sizes[gated] = b.size()
+    assert sizes[True] < sizes[False]

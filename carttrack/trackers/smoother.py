@@ -317,7 +317,10 @@ class _Factors:
         return self.motion.local_speeds(est, self.t_s, self.cfg.smoother.speed_window_s)
 
     def consistent(self, i: int, est: np.ndarray) -> bool:
-        """Whether odometry step i agrees with the estimate ``est`` (N, 3) (the gate)."""
+        """Whether odometry step i agrees with the estimate ``est`` (N, 3) (the gate; with
+        ``motion.odometry_gate_sigmas = 0`` every step does, without computing its relative pose)."""
+        if self.motion.cfg.odometry_gate_sigmas <= 0:
+            return True
         return self.motion.odometry_consistent(self.steps[i], relative_pose(est[i - 1], est[i]))
 
     def unary(self, i: int, k: int):
@@ -356,9 +359,16 @@ class _Factors:
             with np.errstate(divide="ignore"):
                 sig[:, 2] = np.where(Rf[idx] > 1e-4, np.minimum(sh / np.sqrt(p[idx] * Rf[idx]), 10.0), 10.0)
             pose = np.column_stack([mp[idx], mh[idx]]).tolist()
+            # _robust's kernel looked up once (the same shared m-estimator object), not per factor
+            kind = self.cfg.smoother.robust
+            kernel = None if kind == "none" else _m_estimator(kind, float(self.cfg.smoother.robust_k))
+            diag, robust, prior, pose2 = (gtsam.noiseModel.Diagonal.Sigmas, gtsam.noiseModel.Robust.Create,
+                                          gtsam.PriorFactorPose2, gtsam.Pose2)
             for j, i in enumerate(idx.tolist()):
-                nm = _robust(self.cfg, gtsam.noiseModel.Diagonal.Sigmas(sig[j]))
-                out[i] = gtsam.PriorFactorPose2(i, gtsam.Pose2(*pose[j]), nm)
+                nm = diag(sig[j])
+                if kernel is not None:
+                    nm = robust(kernel, nm)
+                out[i] = prior(i, pose2(*pose[j]), nm)
             return out
         for i in np.nonzero(rp.sum(1) >= min_resp)[0]:
             ks = np.nonzero(rp[i] > 1e-6)[0]
@@ -378,11 +388,16 @@ class _Factors:
         with ``smoother.speed_mean``) and its odometry factors (those that pass the gate
         at ``est`` when ``gate``; all of them without an estimate or gate). The factors
         are built once per set of speeds (:meth:`_motion_factors`: the fixed speeds of
-        :meth:`speeds_from` give one set for every start and round), and without
-        odometry the graph itself (it then does not depend on ``est``)."""
+        :meth:`speeds_from` give one set for every start and round), and the graph itself
+        where it does not depend on ``est``: without odometry, without ``gate`` or with the
+        gate off (``motion.odometry_gate_sigmas = 0``, the default)."""
         speeds = self.speeds(est)
         between, odometry = self._motion_factors(speeds)
-        if not self.has_odometry:
+        # the gate at ``est`` selects odometry factors only where there are some and the gate is on
+        # (``motion.odometry_gate_sigmas > 0``; off, every step passes it): otherwise the graph does
+        # not depend on ``est`` and is built once per set of factors
+        gated = gate and est is not None and self.has_odometry and self.motion.cfg.odometry_gate_sigmas > 0
+        if not gated:
             g = self.__dict__.get("_motion")
             if g is not None and g[0] is between:
                 return g[1]
@@ -393,11 +408,11 @@ class _Factors:
         for i in range(1, len(self.dts)):
             if not (self.wnoa and self.coherent[i]):
                 g.add(between[i - 1])
-            if self.steps[i] is not None and (est is None or not gate or self.consistent(i, est)):
+            if self.steps[i] is not None and (not gated or self.consistent(i, est)):
                 f = odometry[i]
                 if f is not None:
                     g.add(f)
-        if not self.has_odometry:
+        if not gated:
             self._motion = (between, g)
         return g
 
