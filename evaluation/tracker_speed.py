@@ -18,7 +18,7 @@
    (:data:`RULE_POOLED_POS_M` and the two after it).
 
 usage: python evaluation/tracker_speed.py [--data DIR (default $CARTTRACK_DATA)] [--baseline DIR]
-       [--repeats 3] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
+       [--repeats 3] [--odometry] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
        [--accuracy BEFORE.md AFTER.md] [--synthetic-accuracy BEFORE.md AFTER.md]
        [--lovo-run PREFIX [--code DIR]] [--lovo-compare BEFORE_PREFIX AFTER_PREFIX]
        [--out evaluation/results_tracker_speed.md]
@@ -61,6 +61,26 @@ for name in sys.argv[3].split(","):
 if len(sys.argv) > 4:
     np.savez(sys.argv[4], **out)
 """
+
+
+def speed_odometry(ds, cache, meas):
+    """The speed sequence ``meas`` with each video's visual odometry (as the default
+    ``carttrack run`` has it: :func:`carttrack.protocol.make_odometry`, estimated against
+    the video's references), in the order of ``benchmark.speed_sequence`` (videos 4 then
+    0); the step into each video's first frame is empty."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from carttrack.odometry import Odometry
+    from carttrack.protocol import make_odometry, reference_for
+    vo = make_odometry(cache)
+    parts = [vo.estimate(ds.video(v), reference_for(ds, v)) for v in (4, 0) if v in ds.videos][:2]
+    if sum(len(o) for o in parts) != len(meas):
+        raise RuntimeError(f"odometry of {sum(len(o) for o in parts)} frames for a speed sequence of {len(meas)}")
+    cat = [np.concatenate([getattr(o, f) for o in parts]) for f in
+           ("dtheta_rad", "sigma_theta_rad", "dpos_m", "sigma_xy_m", "dir_rad", "sigma_dir_rad")]
+    return replace(meas, odometry=Odometry(*cat, source=parts[0].source))
 
 
 def output_rows(files: dict[str, Path], trackers) -> str:
@@ -320,6 +340,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lovo-compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"),
                     help="two --lovo-run prefixes: every video before / after and the accuracy rule's verdict")
     ap.add_argument("--skip", default="", help="comma list of sections to skip: speed,long")
+    ap.add_argument("--odometry", action="store_true",
+                    help="speed sequence with each video's visual odometry (as the default `carttrack run`)")
     ap.add_argument("--code", type=Path, default=ROOT, help="the checkout whose trackers the long-sequence runs and --lovo-run use")
     ap.add_argument("--out", type=Path, default=HERE / "results_tracker_speed.md")
     args = ap.parse_args(argv)
@@ -341,6 +363,8 @@ def main(argv=None) -> int:
         ds = load_dataset(args.data)
         cache = default_cache_dir()
         meas = speed_sequence(ds, cache, 10)
+        if args.odometry:
+            meas = speed_odometry(ds, cache, meas)
         ctx = store_context("cnn", [ds.video(v) for v in ds.labelled_ids], cache, 10, 0)
         with tempfile.TemporaryDirectory() as tmp:
             seq_file = Path(tmp) / "seq.pkl"
@@ -351,7 +375,8 @@ def main(argv=None) -> int:
             table = speed_rows(roots, seq_file, len(meas), trackers, args.repeats, outputs)
             same = output_rows(outputs, trackers) if len(roots) == 2 else ""
             prof = profile_rows(ROOT, seq_file, [t for t in ("pf", "smoother") if t in trackers])
-        md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0), measurements precomputed\n\n"
+        md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0"
+               f"{', with their visual odometry' if args.odometry else ''}), measurements precomputed\n\n"
                + (f"before: `{args.baseline}`; after: this checkout. " if args.baseline else "")
                + f"Median of {args.repeats} runs per checkout, the checkouts alternating "
                f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n"

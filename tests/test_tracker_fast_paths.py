@@ -221,3 +221,44 @@ def test_smoother_motion_graph_is_built_once_unless_the_odometry_gate_is_on(tmp_
                         fac.steps[i], relative_pose(wrong[i - 1], wrong[i]))
         sizes[gated] = b.size()
     assert sizes[True] < sizes[False]
+
+
+def test_tracker_speed_odometry_follows_the_speed_sequence(monkeypatch):
+    """``tracker_speed.py --odometry``: each video's visual odometry (estimated against
+    the video's references) joined in the speed sequence's order (4 then 0); a length
+    that does not match the sequence is an error."""
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    import carttrack.protocol as protocol
+    from carttrack.odometry import Odometry
+    script = Path(__file__).resolve().parents[1] / "evaluation" / "tracker_speed.py"
+    spec = importlib.util.spec_from_file_location("tracker_speed", script)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+    lengths = {4: 3, 0: 2, 1: 4}
+    videos = {v: SimpleNamespace(video_id=v, n=n) for v, n in lengths.items()}
+    ds = SimpleNamespace(videos=videos, labelled_ids=[0, 1, 4], video=videos.__getitem__)
+    seen = []
+
+    class VO:
+        def estimate(self, video, refs):
+            seen.append((video.video_id, sorted(r.video_id for r in refs)))
+            e = Odometry.empty(video.n, "visual")
+            dth = np.r_[np.nan, np.full(video.n - 1, 0.5 * video.video_id + 0.4)]
+            return Odometry(dth, np.where(np.isnan(dth), np.nan, 0.1), e.dpos_m, e.sigma_xy_m, e.dir_rad,
+                            e.sigma_dir_rad, "visual")
+
+    monkeypatch.setattr(protocol, "make_odometry", lambda cache: VO())
+    meas = simulate_measurements(simulate_trajectory(make_store(), 5, np.random.default_rng(0)), make_store(),
+                                 np.random.default_rng(1))
+    out = ts.speed_odometry(ds, None, meas)
+    assert seen == [(4, [0, 1]), (0, [1, 4])]
+    np.testing.assert_allclose(out.odometry.dtheta_rad, [np.nan, 2.4, 2.4, np.nan, 0.4], atol=1e-12)
+    assert out.odometry.source == "visual" and np.array_equal(out.pos_m, meas.pos_m)
+    with pytest.raises(RuntimeError, match="odometry of 5 frames for a speed sequence of 4"):
+        ts.speed_odometry(ds, None, dataclasses.replace(meas, names=meas.names[:4], t_s=meas.t_s[:4],
+                                                        pos_m=meas.pos_m[:4], heading_rad=meas.heading_rad[:4],
+                                                        score=meas.score[:4], valid=meas.valid[:4]))
