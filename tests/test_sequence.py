@@ -184,7 +184,8 @@ def test_smoother_keeps_the_start_with_the_lower_objective(tmp_path):
 
 @pytest.mark.parametrize("body, key", [("sequence_select_rounds = 7", "sequence_select_rounds"),
                                        ("sequence_select_rounds = 0", "sequence_select_rounds"),
-                                       ("sequence_break_prob = 0.0", "sequence_break_prob")])
+                                       ("sequence_break_prob = 0.0", "sequence_break_prob"),
+                                       ("sequence_drop_margin = -1.0", "sequence_drop_margin")])
 def test_sequence_settings_are_validated(tmp_path, body, key):
     p = tmp_path / "smoother.toml"
     p.write_text(f"[smoother]\n{body}\n")
@@ -251,3 +252,69 @@ def test_sequence_transitions_do_not_depend_on_the_block_or_a_reused_buffer(monk
         assert np.array_equal(got, fresh)
         if b0 == 1:
             assert np.isneginf(got[9, :9]).all() and np.isfinite(got[9, 9:]).all()
+
+
+def _kidnap_case():
+    store = make_store()
+    rng = np.random.default_rng(5)
+    ctx = StoreContext(store.ref_pos_m, store.ref_heading_rad,
+                       calibration_pairs(store, np.random.default_rng(123), n_videos=2, n_frames=300,
+                                         outlier_prob=0.05), None, 0)
+    far = np.array([8.0, store.aisle_y_m[-1] - store.aisle_y_m[0]])
+    tr = simulate_trajectory(store, 240, rng, gaps=[(120, 20.0)], kidnaps={120: far})
+    return ctx, simulate_measurements(tr, store, rng, outlier_prob=0.05)
+
+
+@pytest.mark.parametrize("association", ["em", "max-mixture"])
+def test_smoother_rounds_step_by_step_equal_smooth(association, tmp_path):
+    """The smoother's rounds advanced one at a time (``_Rounds``, as the start selection
+    does) give ``smooth``'s result after as many rounds, bit for bit, and go on from
+    there as one call would."""
+    from carttrack.trackers.smoother import _Rounds
+    ctx, meas = _kidnap_case()
+    cfg = tmp_path / "smoother.toml"
+    cfg.write_text(f'[smoother]\nassociation = "{association}"\n')
+    ctx.config_path = cfg
+    tr = make_tracker("smoother", ctx)
+    terms = tr.model.prepare(meas)
+    starts, _ = tr.start(meas, terms)
+    fac = tr.factors(meas, terms)
+    fac.speeds_from(starts["pf"])
+    it = _Rounds(tr, meas, terms, starts["sequence"], fac)
+    for k in (1, 2, 4):
+        while it.rounds < k and it.step():
+            pass
+        a, b = it.result(), tr.smooth(meas, terms, starts["sequence"], k, fac)
+        assert a.rounds == b.rounds and a.converged == b.converged
+        assert np.array_equal(a.est, b.est) and np.array_equal(a.chosen, b.chosen) and a.objective == b.objective
+
+
+def test_sequence_drop_margin_drops_a_trailing_start_early(tmp_path):
+    """``smoother.sequence_drop_margin``: 0 (default) drops nothing; a margin that nothing
+    exceeds gives the default's output bit for bit; a tiny one stops the start that trails
+    after round 1 there (its recorded objective is its round-1 one) and the leader goes on
+    as it would have, so where the leader wins anyway the output is the same."""
+    ctx, meas = _kidnap_case()
+    base = make_tracker("smoother", ctx).track(meas)
+    assert base.extra["dropped_after_round"] == {}
+    outs = {}
+    for m in (1e5, 1e-9):
+        cfg = tmp_path / f"m{m}.toml"
+        cfg.write_text(f"[smoother]\nsequence_drop_margin = {m}\n")
+        ctx.config_path = cfg
+        tr = make_tracker("smoother", ctx)
+        outs[m] = (tr, tr.track(meas))
+    big = outs[1e5][1]
+    assert big.extra["dropped_after_round"] == {}
+    assert np.array_equal(big.pos_m, base.pos_m) and np.array_equal(big.heading_rad, base.heading_rad)
+    assert np.array_equal(big.cov, base.cov) and big.extra["objectives"] == base.extra["objectives"]
+    tr, small = outs[1e-9]
+    (gone, k), = small.extra["dropped_after_round"].items()
+    assert k == 1 and gone != small.extra["start"]
+    terms = tr.model.prepare(meas)
+    starts, _ = tr.start(meas, terms)
+    fac = tr.factors(meas, terms)
+    fac.speeds_from(starts["pf"])
+    assert small.extra["objectives"][gone] == tr.smooth(meas, terms, starts[gone], 1, fac).objective
+    if small.extra["start"] == base.extra["start"]:
+        assert np.array_equal(small.pos_m, base.pos_m) and np.array_equal(small.cov, base.cov)

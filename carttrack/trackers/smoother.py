@@ -501,6 +501,76 @@ class PFSequenceStart:
         return out, pf
 
 
+class _Rounds:
+    """The association rounds of :meth:`SmootherTracker.smooth` from one start, one
+    :meth:`step` at a time (so that several starts can be advanced round by round and
+    compared between rounds: :meth:`SmootherTracker.track`); :meth:`result` at any
+    point is what ``smooth`` returns after that many rounds, and stepping on after it
+    continues the same iteration, bit for bit."""
+
+    def __init__(self, tracker: "SmootherTracker", meas: Measurements, terms: FrameTerms, init: np.ndarray,
+                 fac: "_Factors", init_velocities: np.ndarray | None = None):
+        self.tracker, self.meas, self.terms, self.fac = tracker, meas, terms, fac
+        self.n = len(meas)
+        self.sc = tracker.cfg.smoother
+        self.weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
+        self.est = init.copy()
+        self.chosen = None
+        self.optimizer, self.params = optimizer_params(self.sc, elimination_ordering(self.n, velocities=fac.wnoa))
+        self.rounds = 0
+        self.converged = False
+        self.values = fac.values(self.est, init_velocities)
+        self.graph = gtsam.NonlinearFactorGraph(fac.motion_graph(self.est))
+        self.graph.add(self.weak)
+        self._result = None
+
+    def step(self) -> bool:
+        """One more round; False (and nothing done) once converged."""
+        if self.converged:
+            return False
+        sc, fac, terms, est = self.sc, self.fac, self.terms, self.est
+        self.rounds += 1
+        self._result = None
+        # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
+        g = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
+        g.add(self.weak)
+        if sc.association == "em":
+            for f in fac.em_unaries(est, sc.min_responsibility).values():
+                g.add(f)
+        else:
+            k, inlier = terms.best_component(est[:, :2], est[:, 2])
+            sel = np.where(inlier, k, -1)
+            if self.chosen is not None and np.array_equal(sel, self.chosen):
+                # converged: ``graph`` stays the one ``values`` optimise, with its unaries (the
+                # marginals of the motion factors alone would ignore every measurement)
+                self.converged = True
+                return True
+            self.chosen = sel
+            for i in np.nonzero(sel >= 0)[0]:
+                g.add(fac.unary(int(i), int(sel[i])))
+        self.graph = g
+        self.values = self.optimizer(g, self.values, self.params).optimize()
+        new = _poses(self.values, self.n)
+        step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
+        self.est = new
+        if sc.association == "em" and step < sc.tolerance:
+            self.converged = True
+        return True
+
+    def result(self) -> "SmoothResult":
+        """The smoothing result after the rounds run so far (its objective computed once)."""
+        if self._result is None:
+            chosen = self.chosen
+            if chosen is None:
+                k, inlier = self.terms.best_component(self.est[:, :2], self.est[:, 2])
+                chosen = np.where(inlier, k, -1)
+            objective = self.tracker.objective(self.terms, self.est, self.meas.t_s, self.values,
+                                               self.fac.motion_graph(self.est, gate=False))
+            self._result = SmoothResult(self.est, self.graph, self.values, chosen, self.rounds, self.converged,
+                                        objective)
+        return self._result
+
+
 class SmootherTracker:
     """A composition: the motion model (between and odometry factors), the measurement
     model (unaries), and the start (:class:`PFSequenceStart`)."""
@@ -542,49 +612,12 @@ class SmootherTracker:
         a result's poses (and, with ``smoother.motion_prior = "wnoa"``, its velocities:
         :func:`velocities_of`) continues the same iteration. ``factors`` (of this
         sequence) may be passed to reuse its between factors."""
-        n = len(meas)
-        sc = self.cfg.smoother
         fac = factors if factors is not None else self.factors(meas, terms)
-        weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
-        est = init.copy()
-        chosen = None
-        optimizer, params = optimizer_params(sc, elimination_ordering(n, velocities=fac.wnoa))
-        rounds = 0
-        converged = False
-        values = fac.values(est, init_velocities)
-        graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
-        graph.add(weak)
-        for rounds in range(1, (sc.iterations if max_rounds is None else max_rounds) + 1):
-            # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
-            g = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
-            g.add(weak)
-            if sc.association == "em":
-                for f in fac.em_unaries(est, sc.min_responsibility).values():
-                    g.add(f)
-            else:
-                k, inlier = terms.best_component(est[:, :2], est[:, 2])
-                sel = np.where(inlier, k, -1)
-                if chosen is not None and np.array_equal(sel, chosen):
-                    # converged: ``graph`` stays the one ``values`` optimise, with its unaries (the
-                    # marginals of the motion factors alone would ignore every measurement)
-                    converged = True
-                    break
-                chosen = sel
-                for i in np.nonzero(sel >= 0)[0]:
-                    g.add(fac.unary(int(i), int(sel[i])))
-            graph = g
-            values = optimizer(graph, values, params).optimize()
-            new = _poses(values, n)
-            step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
-            est = new
-            if sc.association == "em" and step < sc.tolerance:
-                converged = True
+        it = _Rounds(self, meas, terms, init, fac, init_velocities)
+        for _ in range(self.cfg.smoother.iterations if max_rounds is None else max_rounds):
+            if not it.step():
                 break
-        if chosen is None:
-            k, inlier = terms.best_component(est[:, :2], est[:, 2])
-            chosen = np.where(inlier, k, -1)
-        objective = self.objective(terms, est, meas.t_s, values, fac.motion_graph(est, gate=False))
-        return SmoothResult(est, graph, values, chosen, rounds, converged, objective)
+        return it.result()
 
     def covariances(self, r: "SmoothResult") -> np.ndarray | None:
         """Per-frame (x, y, heading) covariances (``smoother.marginals``): the marginals
@@ -637,8 +670,23 @@ class SmootherTracker:
         first = sc.sequence_select_rounds if len(starts) > 1 else sc.iterations
         fac = self.factors(measurements, terms)
         fac.speeds_from(starts["pf"])  # speed_mean: the PF trajectory's local speeds, for every start
-        results = {name: self.smooth(measurements, terms, init, first, fac) for name, init in starts.items()}
-        start = min(results, key=lambda name: results[name].objective)
+        runs = {name: _Rounds(self, measurements, terms, init, fac) for name, init in starts.items()}
+        dropped: dict[str, int] = {}
+        margin = float(sc.sequence_drop_margin)
+        for k in range(1, first + 1):
+            for name, it in runs.items():
+                if name not in dropped:
+                    it.step()
+            # a start whose objective trails the leader's by more than the margin after a round
+            # before the last selection round goes no further (its result stays that of round k)
+            alive = [name for name in runs if name not in dropped]
+            if margin > 0 and k < first and len(alive) > 1:
+                best = min(runs[name].result().objective for name in alive)
+                for name in alive:
+                    if runs[name].result().objective > best + margin:
+                        dropped[name] = k
+        results = {name: it.result() for name, it in runs.items()}
+        start = min((name for name in runs if name not in dropped), key=lambda name: results[name].objective)
         r = results[start]
         if not r.converged and r.rounds < sc.iterations:
             more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds, fac,
@@ -651,5 +699,6 @@ class SmootherTracker:
                           r.est[:, 2].copy(), cov, source=f"{measurements.source}/smoother-{self.config_hash}",
                           extra=self._extra(candidate=r.chosen, rounds=r.rounds, start=start,
                                             objectives={k: v.objective for k, v in results.items()},
+                                            dropped_after_round=dropped,
                                             objective=r.objective,
                                             pf_pos_m=pf.pos_m, pf_heading_rad=pf.heading_rad))
