@@ -177,8 +177,10 @@ class SmootherSection:
                                          # the result with the lower negative log posterior
     sequence_break_prob: float = between(0.05, 0, 1, lo_open=True, hi_open=True)  # Viterbi: probability that consecutive chosen candidates are unrelated
     sequence_select_rounds: int = 3      # rounds run from each start before the better one goes on alone
-    sequence_drop_margin: float = between(0.0, 0, math.inf)  # a start whose objective (nats) trails the leader's by more than
-                                         # this after a selection round before the last goes no further (0: off)
+    sequence_early_drop: bool = True     # a start that cannot catch up with the leader before the last selection round
+                                         # goes no further: its objective trails by more than sequence_drop_margin plus
+                                         # its last round's gain times the selection rounds left (rounds converge: their gains shrink)
+    sequence_drop_margin: float = between(10.0, 0, math.inf)  # that margin (nats)
     speed_mean: bool = True              # between factors' mean: the PF trajectory's local speed ahead (no pull at the ends), not zero
     speed_window_s: float = positive(1.5)  # speed_mean: the local speed is the mean forward speed over +- this long
     motion_prior: str = "between"        # between (a Pose2 between factor per step) or wnoa (constant velocity: a velocity

@@ -289,32 +289,50 @@ def test_smoother_rounds_step_by_step_equal_smooth(association, tmp_path):
         assert np.array_equal(a.est, b.est) and np.array_equal(a.chosen, b.chosen) and a.objective == b.objective
 
 
-def test_sequence_drop_margin_drops_a_trailing_start_early(tmp_path):
-    """``smoother.sequence_drop_margin``: 0 (default) drops nothing; a margin that nothing
-    exceeds gives the default's output bit for bit; a tiny one stops the start that trails
-    after round 1 there (its recorded objective is its round-1 one) and the leader goes on
-    as it would have, so where the leader wins anyway the output is the same."""
+def test_sequence_early_drop_stops_a_start_that_cannot_catch_up(tmp_path):
+    """``smoother.sequence_early_drop`` (default on): after a selection round before the
+    last, a start whose objective trails the leader's by more than
+    ``sequence_drop_margin`` plus its last round's gain times the rounds left goes no
+    further. A second start 2 m off the particle filter's is dropped after round 1 (its
+    recorded objective is its round-1 one, and the rule's inequality holds); the leader
+    goes on as it would have, so the output is the one with the drop off, bit for bit. A
+    margin that nothing exceeds drops nothing, also bit for bit."""
+    from carttrack.trackers.smoother import SmootherTracker
     ctx, meas = _kidnap_case()
-    base = make_tracker("smoother", ctx).track(meas)
-    assert base.extra["dropped_after_round"] == {}
+
+    class Shifted:  # the tracker's own start, its "sequence" replaced by the PF's shifted 2 m
+        def __init__(self, inner):
+            self.inner, self.pf = inner, inner.pf
+
+        def __call__(self, m, terms):
+            s, pf = self.inner(m, terms)
+            bad = s["pf"].copy()
+            bad[:, 0] += 2.0
+            return {"pf": s["pf"], "sequence": bad}, pf
+
     outs = {}
-    for m in (1e5, 1e-9):
-        cfg = tmp_path / f"m{m}.toml"
-        cfg.write_text(f"[smoother]\nsequence_drop_margin = {m}\n")
+    for name, body in (("off", "sequence_early_drop = false"), ("on", ""), ("huge", "sequence_drop_margin = 1e5")):
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text(f"[smoother]\n{body}\n")
         ctx.config_path = cfg
-        tr = make_tracker("smoother", ctx)
-        outs[m] = (tr, tr.track(meas))
-    big = outs[1e5][1]
-    assert big.extra["dropped_after_round"] == {}
-    assert np.array_equal(big.pos_m, base.pos_m) and np.array_equal(big.heading_rad, base.heading_rad)
-    assert np.array_equal(big.cov, base.cov) and big.extra["objectives"] == base.extra["objectives"]
-    tr, small = outs[1e-9]
-    (gone, k), = small.extra["dropped_after_round"].items()
-    assert k == 1 and gone != small.extra["start"]
+        base = make_tracker("smoother", ctx)
+        tr = SmootherTracker(base.cfg, base.model, base.map, 0, start=Shifted(base.start))
+        outs[name] = (tr, tr.track(meas))
+    off, on, huge = (outs[k][1] for k in ("off", "on", "huge"))
+    assert off.extra["dropped_after_round"] == {} and huge.extra["dropped_after_round"] == {}
+    assert on.extra["dropped_after_round"] == {"sequence": 1} and on.extra["start"] == off.extra["start"] == "pf"
+    for o in (on, huge):
+        assert np.array_equal(o.pos_m, off.pos_m) and np.array_equal(o.heading_rad, off.heading_rad)
+        assert np.array_equal(o.cov, off.cov) and o.extra["objectives"]["pf"] == off.extra["objectives"]["pf"]
+    assert huge.extra["objectives"] == off.extra["objectives"]
+    tr = outs["on"][0]
     terms = tr.model.prepare(meas)
     starts, _ = tr.start(meas, terms)
     fac = tr.factors(meas, terms)
     fac.speeds_from(starts["pf"])
-    assert small.extra["objectives"][gone] == tr.smooth(meas, terms, starts[gone], 1, fac).objective
-    if small.extra["start"] == base.extra["start"]:
-        assert np.array_equal(small.pos_m, base.pos_m) and np.array_equal(small.cov, base.cov)
+    obj = {n: [tr.smooth(meas, terms, x, k, fac).objective for k in (0, 1)] for n, x in starts.items()}
+    assert on.extra["objectives"]["sequence"] == obj["sequence"][1]
+    sc = tr.cfg.smoother
+    assert sc.sequence_drop_margin == 10.0 and sc.sequence_select_rounds == 3
+    gain = obj["sequence"][0] - obj["sequence"][1]
+    assert obj["sequence"][1] - obj["pf"][1] > sc.sequence_drop_margin + 2 * gain

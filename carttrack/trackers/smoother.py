@@ -672,19 +672,23 @@ class SmootherTracker:
         fac.speeds_from(starts["pf"])  # speed_mean: the PF trajectory's local speeds, for every start
         runs = {name: _Rounds(self, measurements, terms, init, fac) for name, init in starts.items()}
         dropped: dict[str, int] = {}
-        margin = float(sc.sequence_drop_margin)
+        early = sc.sequence_early_drop and len(runs) > 1 and first > 1
+        last = {name: it.result().objective for name, it in runs.items()} if early else {}  # at the starts
         for k in range(1, first + 1):
             for name, it in runs.items():
                 if name not in dropped:
                     it.step()
-            # a start whose objective trails the leader's by more than the margin after a round
-            # before the last selection round goes no further (its result stays that of round k)
             alive = [name for name in runs if name not in dropped]
-            if margin > 0 and k < first and len(alive) > 1:
-                best = min(runs[name].result().objective for name in alive)
+            if early and k < first and len(alive) > 1:
+                obj = {name: runs[name].result().objective for name in alive}
+                best = min(obj.values())
                 for name in alive:
-                    if runs[name].result().objective > best + margin:
+                    # the objective cannot catch up by the last selection round if it kept falling at its
+                    # last round's rate (rounds converge: their gains shrink), with a margin (nats) to spare
+                    gain = max(last[name] - obj[name], 0.0)
+                    if obj[name] - best > sc.sequence_drop_margin + (first - k) * gain:
                         dropped[name] = k
+                last.update(obj)
         results = {name: it.result() for name, it in runs.items()}
         start = min((name for name in runs if name not in dropped), key=lambda name: results[name].objective)
         r = results[start]
