@@ -15,7 +15,13 @@ likely candidate sequence (:mod:`carttrack.trackers.sequence`, Viterbi over the 
 lists). Each is iterated ``smoother.sequence_select_rounds`` rounds; the one with the
 lower negative log posterior (:meth:`SmootherTracker.objective`: the exact mixture
 likelihood, the between factors and a penalty on backward motion) goes on to
-``smoother.iterations`` rounds. The causal PF can lose the cart for tens of seconds
+``smoother.iterations`` rounds. The starts advance round by round; with
+``smoother.sequence_early_drop`` a start that cannot catch up before the choice (its
+objective trails by more than ``sequence_drop_margin`` plus its last round's gain times
+the selection rounds left) is dropped early: the leader's rounds are the same, so the
+result is the same wherever the dropped start would have lost (with odometry the
+sequence start is dropped after round 2 on every real video without verification:
+``evaluation/results_tracker_speed.md``). The causal PF can lose the cart for tens of seconds
 (a confident look-alike, a turn missed while the inlier probability is low) and a
 local EM cannot leave that basin; the sequence has no start to lose.
 
