@@ -184,7 +184,8 @@ def test_smoother_keeps_the_start_with_the_lower_objective(tmp_path):
 
 @pytest.mark.parametrize("body, key", [("sequence_select_rounds = 7", "sequence_select_rounds"),
                                        ("sequence_select_rounds = 0", "sequence_select_rounds"),
-                                       ("sequence_break_prob = 0.0", "sequence_break_prob")])
+                                       ("sequence_break_prob = 0.0", "sequence_break_prob"),
+                                       ("sequence_drop_margin = -1.0", "sequence_drop_margin")])
 def test_sequence_settings_are_validated(tmp_path, body, key):
     p = tmp_path / "smoother.toml"
     p.write_text(f"[smoother]\n{body}\n")
@@ -211,3 +212,127 @@ def test_smoother_recovers_from_a_lost_pf_start(tmp_path, association):
     out = make_tracker("smoother", ctx).track(meas)
     err = np.hypot(*(out.pos_m - tr.pos_m).T)
     assert np.median(err) < 0.4 and np.percentile(err[120:], 90) < 1.0, (association, out.extra["start"])
+
+
+def test_sequence_transitions_do_not_depend_on_the_block_or_a_reused_buffer(monkeypatch):
+    """The Viterbi's transitions are written block by block into one reused buffer
+    (:func:`carttrack.trackers.sequence._transitions` with ``out``): a buffer full of
+    NaN gives the same array as a fresh one (every entry written, -inf where a frame has
+    no predecessor that far back), and small blocks give the same path as one block, with
+    and without odometry (partly missing) and with a gap in time."""
+    from carttrack.odometry import Odometry
+    from carttrack.trackers import sequence as seq
+    rng = np.random.default_rng(3)
+    n, k = 90, 4
+    t = np.arange(n) / 3.0
+    t[50:] += 20.0  # a gap
+    cp = rng.normal(0, 2.0, (n, k, 2)) + (0.3 * np.arange(n))[:, None, None]
+    ch = rng.uniform(-np.pi, np.pi, (n, k))
+    meas = meas_from(t, cp, ch, np.sort(rng.uniform(0.8, 0.95, (n, k)), axis=1)[:, ::-1])
+    terms = model().prepare(meas)
+    dth = np.r_[np.nan, rng.normal(0, 0.1, n - 1)]
+    dth[rng.random(n) < 0.2] = np.nan
+    e = Odometry.empty(n)
+    od = Odometry(dth, np.where(np.isnan(dth), np.nan, 0.05), e.dpos_m, e.sigma_xy_m, e.dir_rad, e.sigma_dir_rad)
+    args = (terms, t, MotionConfig(), 0.05, -math.log(600 * 2 * math.pi))
+    for kw in ({}, {"odometry": od}):
+        whole = candidate_sequence(*args, **kw)
+        with monkeypatch.context() as m:
+            m.setattr(seq, "BLOCK", 7)
+            assert np.array_equal(candidate_sequence(*args, **kw), whole)
+    # the buffer path against a fresh array, for the first block (rows without predecessors) and a later one
+    mvar = np.full((n, 1), 1.0 / terms.inv_sp2), np.full((n, 1), 1.0 / terms.inv_sh2)
+    c_out = np.concatenate([[0.0], np.cumsum(terms.logfloor * terms.power)])
+    for b0, b1 in ((1, 30), (30, 61)):
+        targs = (terms, t, b0, b1, 10, MotionConfig(), 0.0, *mvar, c_out, math.log1p(-0.05), -9.0)
+        fresh = seq._transitions(*targs)
+        buf = np.full((10, 40, k, k), np.nan)
+        got = seq._transitions(*targs, out=buf)
+        assert got.shape == (10, b1 - b0, k, k) and not np.isnan(got).any()
+        assert np.array_equal(got, fresh)
+        if b0 == 1:
+            assert np.isneginf(got[9, :9]).all() and np.isfinite(got[9, 9:]).all()
+
+
+def _kidnap_case():
+    store = make_store()
+    rng = np.random.default_rng(5)
+    ctx = StoreContext(store.ref_pos_m, store.ref_heading_rad,
+                       calibration_pairs(store, np.random.default_rng(123), n_videos=2, n_frames=300,
+                                         outlier_prob=0.05), None, 0)
+    far = np.array([8.0, store.aisle_y_m[-1] - store.aisle_y_m[0]])
+    tr = simulate_trajectory(store, 240, rng, gaps=[(120, 20.0)], kidnaps={120: far})
+    return ctx, simulate_measurements(tr, store, rng, outlier_prob=0.05)
+
+
+@pytest.mark.parametrize("association", ["em", "max-mixture"])
+def test_smoother_rounds_step_by_step_equal_smooth(association, tmp_path):
+    """The smoother's rounds advanced one at a time (``_Rounds``, as the start selection
+    does) give ``smooth``'s result after as many rounds, bit for bit, and go on from
+    there as one call would."""
+    from carttrack.trackers.smoother import _Rounds
+    ctx, meas = _kidnap_case()
+    cfg = tmp_path / "smoother.toml"
+    cfg.write_text(f'[smoother]\nassociation = "{association}"\n')
+    ctx.config_path = cfg
+    tr = make_tracker("smoother", ctx)
+    terms = tr.model.prepare(meas)
+    starts, _ = tr.start(meas, terms)
+    fac = tr.factors(meas, terms)
+    fac.speeds_from(starts["pf"])
+    it = _Rounds(tr, meas, terms, starts["sequence"], fac)
+    for k in (1, 2, 4):
+        while it.rounds < k and it.step():
+            pass
+        a, b = it.result(), tr.smooth(meas, terms, starts["sequence"], k, fac)
+        assert a.rounds == b.rounds and a.converged == b.converged
+        assert np.array_equal(a.est, b.est) and np.array_equal(a.chosen, b.chosen) and a.objective == b.objective
+
+
+def test_sequence_early_drop_stops_a_start_that_cannot_catch_up(tmp_path):
+    """``smoother.sequence_early_drop`` (default on): after a selection round before the
+    last, a start whose objective trails the leader's by more than
+    ``sequence_drop_margin`` plus its last round's gain times the rounds left goes no
+    further. A second start 2 m off the particle filter's is dropped after round 1 (its
+    recorded objective is its round-1 one, and the rule's inequality holds); the leader
+    goes on as it would have, so the output is the one with the drop off, bit for bit. A
+    margin that nothing exceeds drops nothing, also bit for bit."""
+    from carttrack.trackers.smoother import SmootherTracker
+    ctx, meas = _kidnap_case()
+
+    class Shifted:  # the tracker's own start, its "sequence" replaced by the PF's shifted 2 m
+        def __init__(self, inner):
+            self.inner, self.pf = inner, inner.pf
+
+        def __call__(self, m, terms):
+            s, pf = self.inner(m, terms)
+            bad = s["pf"].copy()
+            bad[:, 0] += 2.0
+            return {"pf": s["pf"], "sequence": bad}, pf
+
+    outs = {}
+    for name, body in (("off", "sequence_early_drop = false"), ("on", ""), ("huge", "sequence_drop_margin = 1e5")):
+        cfg = tmp_path / f"{name}.toml"
+        cfg.write_text(f"[smoother]\n{body}\n")
+        ctx.config_path = cfg
+        base = make_tracker("smoother", ctx)
+        tr = SmootherTracker(base.cfg, base.model, base.map, 0, start=Shifted(base.start))
+        outs[name] = (tr, tr.track(meas))
+    off, on, huge = (outs[k][1] for k in ("off", "on", "huge"))
+    assert off.extra["dropped_after_round"] == {} and huge.extra["dropped_after_round"] == {}
+    assert on.extra["dropped_after_round"] == {"sequence": 1} and on.extra["start"] == off.extra["start"] == "pf"
+    for o in (on, huge):
+        assert np.array_equal(o.pos_m, off.pos_m) and np.array_equal(o.heading_rad, off.heading_rad)
+        assert np.array_equal(o.cov, off.cov) and o.extra["objectives"]["pf"] == off.extra["objectives"]["pf"]
+    assert huge.extra["objectives"] == off.extra["objectives"]
+    tr = outs["on"][0]
+    terms = tr.model.prepare(meas)
+    starts, _ = tr.start(meas, terms)
+    fac = tr.factors(meas, terms)
+    fac.speeds_from(starts["pf"])
+    obj = {n: [tr.smooth(meas, terms, x, k, fac).objective for k in (0, 1)] for n, x in starts.items()}
+    assert on.extra["objectives"]["sequence"] == obj["sequence"][1]
+    sc = tr.cfg.smoother
+    assert sc.sequence_drop_margin == 10.0 and sc.sequence_select_rounds == 3
+    gain = obj["sequence"][0] - obj["sequence"][1]
+    assert obj["sequence"][1] - obj["pf"][1] > sc.sequence_drop_margin + 2 * gain

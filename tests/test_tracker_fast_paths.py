@@ -177,3 +177,88 @@ def test_tracker_speed_lovo_rule_verdict():
     assert not ok and "FAIL" in row
     ok, row = verdict({"0": [0.3, 2.0], "1": [0.2, 1.1], "all": [0.25, 1.551]})     # orientation +0.051 deg
     assert not ok and "FAIL" in row
+
+
+def test_smoother_motion_graph_is_built_once_unless_the_odometry_gate_is_on(tmp_path):
+    """With odometry and the gate off (``motion.odometry_gate_sigmas = 0``, the default)
+    the smoother's motion graph does not depend on the estimate: one graph, every
+    odometry factor in it, also for the objective (``gate=False``). With the gate on it
+    is rebuilt per estimate: a wrong estimate loses factors the true one keeps, and
+    ``consistent`` is the motion model's gate."""
+    import dataclasses
+
+    from simulate import simulate_odometry
+
+    from carttrack.trackers.smoother import relative_pose
+    store = make_store()
+    rng = np.random.default_rng(8)
+    truth = simulate_trajectory(store, 120, rng)
+    meas = simulate_measurements(truth, store, rng)
+    od, _ = simulate_odometry(truth, np.random.default_rng(2), outlier_prob=0.1)
+    meas = dataclasses.replace(meas, odometry=od)
+    est = np.column_stack([truth.pos_m, truth.heading_rad])
+    wrong = est + np.random.default_rng(3).normal(0, [0.5, 0.5, 0.5], est.shape)
+    ctx = store_context(store)
+    cfg_file = tmp_path / "gate.toml"
+    cfg_file.write_text("[motion]\nodometry_gate_sigmas = 2.0\n")
+    sizes = {}
+    for gated, c in ((False, ctx), (True, dataclasses.replace(ctx, config_path=cfg_file))):
+        tr = make_tracker("smoother", c)
+        fac = tr.factors(meas, tr.model.prepare(meas))
+        fac.speeds_from(est)
+        n_odo = sum(s is not None for s in fac.steps)
+        assert n_odo > 100
+        every = fac.motion_graph(est, gate=False)
+        assert every.size() == len(meas) - 1 + n_odo
+        a, b = fac.motion_graph(est), fac.motion_graph(wrong)
+        if not gated:
+            assert a is b is every
+        else:
+            assert a is not b and b.size() < a.size() <= every.size()
+            for i in range(1, len(meas)):
+                if fac.steps[i] is not None:
+                    assert fac.consistent(i, wrong) == tr.motion.odometry_consistent(
+                        fac.steps[i], relative_pose(wrong[i - 1], wrong[i]))
+        sizes[gated] = b.size()
+    assert sizes[True] < sizes[False]
+
+
+def test_tracker_speed_odometry_follows_the_speed_sequence(monkeypatch):
+    """``tracker_speed.py --odometry``: each video's visual odometry (estimated against
+    the video's references) joined in the speed sequence's order (4 then 0); a length
+    that does not match the sequence is an error."""
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    import carttrack.protocol as protocol
+    from carttrack.odometry import Odometry
+    script = Path(__file__).resolve().parents[1] / "evaluation" / "tracker_speed.py"
+    spec = importlib.util.spec_from_file_location("tracker_speed", script)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+    lengths = {4: 3, 0: 2, 1: 4}
+    videos = {v: SimpleNamespace(video_id=v, n=n) for v, n in lengths.items()}
+    ds = SimpleNamespace(videos=videos, labelled_ids=[0, 1, 4], video=videos.__getitem__)
+    seen = []
+
+    class VO:
+        def estimate(self, video, refs):
+            seen.append((video.video_id, sorted(r.video_id for r in refs)))
+            e = Odometry.empty(video.n, "visual")
+            dth = np.r_[np.nan, np.full(video.n - 1, 0.5 * video.video_id + 0.4)]
+            return Odometry(dth, np.where(np.isnan(dth), np.nan, 0.1), e.dpos_m, e.sigma_xy_m, e.dir_rad,
+                            e.sigma_dir_rad, "visual")
+
+    monkeypatch.setattr(protocol, "make_odometry", lambda cache: VO())
+    meas = simulate_measurements(simulate_trajectory(make_store(), 5, np.random.default_rng(0)), make_store(),
+                                 np.random.default_rng(1))
+    out = ts.speed_odometry(ds, None, meas)
+    assert seen == [(4, [0, 1]), (0, [1, 4])]
+    np.testing.assert_allclose(out.odometry.dtheta_rad, [np.nan, 2.4, 2.4, np.nan, 0.4], atol=1e-12)
+    assert out.odometry.source == "visual" and np.array_equal(out.pos_m, meas.pos_m)
+    with pytest.raises(RuntimeError, match="odometry of 5 frames for a speed sequence of 4"):
+        ts.speed_odometry(ds, None, dataclasses.replace(meas, names=meas.names[:4], t_s=meas.t_s[:4],
+                                                        pos_m=meas.pos_m[:4], heading_rad=meas.heading_rad[:4],
+                                                        score=meas.score[:4], valid=meas.valid[:4]))

@@ -15,7 +15,13 @@ likely candidate sequence (:mod:`carttrack.trackers.sequence`, Viterbi over the 
 lists). Each is iterated ``smoother.sequence_select_rounds`` rounds; the one with the
 lower negative log posterior (:meth:`SmootherTracker.objective`: the exact mixture
 likelihood, the between factors and a penalty on backward motion) goes on to
-``smoother.iterations`` rounds. The causal PF can lose the cart for tens of seconds
+``smoother.iterations`` rounds. The starts advance round by round; with
+``smoother.sequence_early_drop`` a start that cannot catch up before the choice (its
+objective trails by more than ``sequence_drop_margin`` plus its last round's gain times
+the selection rounds left) is dropped early: the leader's rounds are the same, so the
+result is the same wherever the dropped start would have lost (with odometry the
+sequence start is dropped after round 2 on every real video without verification:
+``evaluation/results_tracker_speed.md``). The causal PF can lose the cart for tens of seconds
 (a confident look-alike, a turn missed while the inlier probability is low) and a
 local EM cannot leave that basin; the sequence has no start to lose.
 
@@ -317,7 +323,10 @@ class _Factors:
         return self.motion.local_speeds(est, self.t_s, self.cfg.smoother.speed_window_s)
 
     def consistent(self, i: int, est: np.ndarray) -> bool:
-        """Whether odometry step i agrees with the estimate ``est`` (N, 3) (the gate)."""
+        """Whether odometry step i agrees with the estimate ``est`` (N, 3) (the gate; with
+        ``motion.odometry_gate_sigmas = 0`` every step does, without computing its relative pose)."""
+        if self.motion.cfg.odometry_gate_sigmas <= 0:
+            return True
         return self.motion.odometry_consistent(self.steps[i], relative_pose(est[i - 1], est[i]))
 
     def unary(self, i: int, k: int):
@@ -356,9 +365,16 @@ class _Factors:
             with np.errstate(divide="ignore"):
                 sig[:, 2] = np.where(Rf[idx] > 1e-4, np.minimum(sh / np.sqrt(p[idx] * Rf[idx]), 10.0), 10.0)
             pose = np.column_stack([mp[idx], mh[idx]]).tolist()
+            # _robust's kernel looked up once (the same shared m-estimator object), not per factor
+            kind = self.cfg.smoother.robust
+            kernel = None if kind == "none" else _m_estimator(kind, float(self.cfg.smoother.robust_k))
+            diag, robust, prior, pose2 = (gtsam.noiseModel.Diagonal.Sigmas, gtsam.noiseModel.Robust.Create,
+                                          gtsam.PriorFactorPose2, gtsam.Pose2)
             for j, i in enumerate(idx.tolist()):
-                nm = _robust(self.cfg, gtsam.noiseModel.Diagonal.Sigmas(sig[j]))
-                out[i] = gtsam.PriorFactorPose2(i, gtsam.Pose2(*pose[j]), nm)
+                nm = diag(sig[j])
+                if kernel is not None:
+                    nm = robust(kernel, nm)
+                out[i] = prior(i, pose2(*pose[j]), nm)
             return out
         for i in np.nonzero(rp.sum(1) >= min_resp)[0]:
             ks = np.nonzero(rp[i] > 1e-6)[0]
@@ -378,11 +394,16 @@ class _Factors:
         with ``smoother.speed_mean``) and its odometry factors (those that pass the gate
         at ``est`` when ``gate``; all of them without an estimate or gate). The factors
         are built once per set of speeds (:meth:`_motion_factors`: the fixed speeds of
-        :meth:`speeds_from` give one set for every start and round), and without
-        odometry the graph itself (it then does not depend on ``est``)."""
+        :meth:`speeds_from` give one set for every start and round), and the graph itself
+        where it does not depend on ``est``: without odometry, without ``gate`` or with the
+        gate off (``motion.odometry_gate_sigmas = 0``, the default)."""
         speeds = self.speeds(est)
         between, odometry = self._motion_factors(speeds)
-        if not self.has_odometry:
+        # the gate at ``est`` selects odometry factors only where there are some and the gate is on
+        # (``motion.odometry_gate_sigmas > 0``; off, every step passes it): otherwise the graph does
+        # not depend on ``est`` and is built once per set of factors
+        gated = gate and est is not None and self.has_odometry and self.motion.cfg.odometry_gate_sigmas > 0
+        if not gated:
             g = self.__dict__.get("_motion")
             if g is not None and g[0] is between:
                 return g[1]
@@ -393,11 +414,11 @@ class _Factors:
         for i in range(1, len(self.dts)):
             if not (self.wnoa and self.coherent[i]):
                 g.add(between[i - 1])
-            if self.steps[i] is not None and (est is None or not gate or self.consistent(i, est)):
+            if self.steps[i] is not None and (not gated or self.consistent(i, est)):
                 f = odometry[i]
                 if f is not None:
                     g.add(f)
-        if not self.has_odometry:
+        if not gated:
             self._motion = (between, g)
         return g
 
@@ -486,6 +507,76 @@ class PFSequenceStart:
         return out, pf
 
 
+class _Rounds:
+    """The association rounds of :meth:`SmootherTracker.smooth` from one start, one
+    :meth:`step` at a time (so that several starts can be advanced round by round and
+    compared between rounds: :meth:`SmootherTracker.track`); :meth:`result` at any
+    point is what ``smooth`` returns after that many rounds, and stepping on after it
+    continues the same iteration, bit for bit."""
+
+    def __init__(self, tracker: "SmootherTracker", meas: Measurements, terms: FrameTerms, init: np.ndarray,
+                 fac: "_Factors", init_velocities: np.ndarray | None = None):
+        self.tracker, self.meas, self.terms, self.fac = tracker, meas, terms, fac
+        self.n = len(meas)
+        self.sc = tracker.cfg.smoother
+        self.weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
+        self.est = init.copy()
+        self.chosen = None
+        self.optimizer, self.params = optimizer_params(self.sc, elimination_ordering(self.n, velocities=fac.wnoa))
+        self.rounds = 0
+        self.converged = False
+        self.values = fac.values(self.est, init_velocities)
+        self.graph = gtsam.NonlinearFactorGraph(fac.motion_graph(self.est))
+        self.graph.add(self.weak)
+        self._result = None
+
+    def step(self) -> bool:
+        """One more round; False (and nothing done) once converged."""
+        if self.converged:
+            return False
+        sc, fac, terms, est = self.sc, self.fac, self.terms, self.est
+        self.rounds += 1
+        self._result = None
+        # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
+        g = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
+        g.add(self.weak)
+        if sc.association == "em":
+            for f in fac.em_unaries(est, sc.min_responsibility).values():
+                g.add(f)
+        else:
+            k, inlier = terms.best_component(est[:, :2], est[:, 2])
+            sel = np.where(inlier, k, -1)
+            if self.chosen is not None and np.array_equal(sel, self.chosen):
+                # converged: ``graph`` stays the one ``values`` optimise, with its unaries (the
+                # marginals of the motion factors alone would ignore every measurement)
+                self.converged = True
+                return True
+            self.chosen = sel
+            for i in np.nonzero(sel >= 0)[0]:
+                g.add(fac.unary(int(i), int(sel[i])))
+        self.graph = g
+        self.values = self.optimizer(g, self.values, self.params).optimize()
+        new = _poses(self.values, self.n)
+        step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
+        self.est = new
+        if sc.association == "em" and step < sc.tolerance:
+            self.converged = True
+        return True
+
+    def result(self) -> "SmoothResult":
+        """The smoothing result after the rounds run so far (its objective computed once)."""
+        if self._result is None:
+            chosen = self.chosen
+            if chosen is None:
+                k, inlier = self.terms.best_component(self.est[:, :2], self.est[:, 2])
+                chosen = np.where(inlier, k, -1)
+            objective = self.tracker.objective(self.terms, self.est, self.meas.t_s, self.values,
+                                               self.fac.motion_graph(self.est, gate=False))
+            self._result = SmoothResult(self.est, self.graph, self.values, chosen, self.rounds, self.converged,
+                                        objective)
+        return self._result
+
+
 class SmootherTracker:
     """A composition: the motion model (between and odometry factors), the measurement
     model (unaries), and the start (:class:`PFSequenceStart`)."""
@@ -527,49 +618,12 @@ class SmootherTracker:
         a result's poses (and, with ``smoother.motion_prior = "wnoa"``, its velocities:
         :func:`velocities_of`) continues the same iteration. ``factors`` (of this
         sequence) may be passed to reuse its between factors."""
-        n = len(meas)
-        sc = self.cfg.smoother
         fac = factors if factors is not None else self.factors(meas, terms)
-        weak = fac.weak(0, init[0])  # numerical anchor only: not part of the objective
-        est = init.copy()
-        chosen = None
-        optimizer, params = optimizer_params(sc, elimination_ordering(n, velocities=fac.wnoa))
-        rounds = 0
-        converged = False
-        values = fac.values(est, init_velocities)
-        graph = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
-        graph.add(weak)
-        for rounds in range(1, (sc.iterations if max_rounds is None else max_rounds) + 1):
-            # the motion factors at the current estimate (local speeds, odometry gate), the weak anchor
-            g = gtsam.NonlinearFactorGraph(fac.motion_graph(est))
-            g.add(weak)
-            if sc.association == "em":
-                for f in fac.em_unaries(est, sc.min_responsibility).values():
-                    g.add(f)
-            else:
-                k, inlier = terms.best_component(est[:, :2], est[:, 2])
-                sel = np.where(inlier, k, -1)
-                if chosen is not None and np.array_equal(sel, chosen):
-                    # converged: ``graph`` stays the one ``values`` optimise, with its unaries (the
-                    # marginals of the motion factors alone would ignore every measurement)
-                    converged = True
-                    break
-                chosen = sel
-                for i in np.nonzero(sel >= 0)[0]:
-                    g.add(fac.unary(int(i), int(sel[i])))
-            graph = g
-            values = optimizer(graph, values, params).optimize()
-            new = _poses(values, n)
-            step = max(np.abs(new[:, :2] - est[:, :2]).max(), np.abs(wrap_rad(new[:, 2] - est[:, 2])).max())
-            est = new
-            if sc.association == "em" and step < sc.tolerance:
-                converged = True
+        it = _Rounds(self, meas, terms, init, fac, init_velocities)
+        for _ in range(self.cfg.smoother.iterations if max_rounds is None else max_rounds):
+            if not it.step():
                 break
-        if chosen is None:
-            k, inlier = terms.best_component(est[:, :2], est[:, 2])
-            chosen = np.where(inlier, k, -1)
-        objective = self.objective(terms, est, meas.t_s, values, fac.motion_graph(est, gate=False))
-        return SmoothResult(est, graph, values, chosen, rounds, converged, objective)
+        return it.result()
 
     def covariances(self, r: "SmoothResult") -> np.ndarray | None:
         """Per-frame (x, y, heading) covariances (``smoother.marginals``): the marginals
@@ -622,8 +676,27 @@ class SmootherTracker:
         first = sc.sequence_select_rounds if len(starts) > 1 else sc.iterations
         fac = self.factors(measurements, terms)
         fac.speeds_from(starts["pf"])  # speed_mean: the PF trajectory's local speeds, for every start
-        results = {name: self.smooth(measurements, terms, init, first, fac) for name, init in starts.items()}
-        start = min(results, key=lambda name: results[name].objective)
+        runs = {name: _Rounds(self, measurements, terms, init, fac) for name, init in starts.items()}
+        dropped: dict[str, int] = {}
+        early = sc.sequence_early_drop and len(runs) > 1 and first > 1
+        last = {name: it.result().objective for name, it in runs.items()} if early else {}  # at the starts
+        for k in range(1, first + 1):
+            for name, it in runs.items():
+                if name not in dropped:
+                    it.step()
+            alive = [name for name in runs if name not in dropped]
+            if early and k < first and len(alive) > 1:
+                obj = {name: runs[name].result().objective for name in alive}
+                best = min(obj.values())
+                for name in alive:
+                    # the objective cannot catch up by the last selection round if it kept falling at its
+                    # last round's rate (rounds converge: their gains shrink), with a margin (nats) to spare
+                    gain = max(last[name] - obj[name], 0.0)
+                    if obj[name] - best > sc.sequence_drop_margin + (first - k) * gain:
+                        dropped[name] = k
+                last.update(obj)
+        results = {name: it.result() for name, it in runs.items()}
+        start = min((name for name in runs if name not in dropped), key=lambda name: results[name].objective)
         r = results[start]
         if not r.converged and r.rounds < sc.iterations:
             more = self.smooth(measurements, terms, r.est, sc.iterations - r.rounds, fac,
@@ -636,5 +709,6 @@ class SmootherTracker:
                           r.est[:, 2].copy(), cov, source=f"{measurements.source}/smoother-{self.config_hash}",
                           extra=self._extra(candidate=r.chosen, rounds=r.rounds, start=start,
                                             objectives={k: v.objective for k, v in results.items()},
+                                            dropped_after_round=dropped,
                                             objective=r.objective,
                                             pf_pos_m=pf.pos_m, pf_heading_rad=pf.heading_rad))
