@@ -120,11 +120,14 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
   additionally fine-tunes EfficientNet-Lite0's last stage (block 15 + head conv, BN
   statistics frozen) on cached stage inputs; it is implemented and smoke-tested but not
   benchmarked (CPU budget).
-- **posenet, the default since 2026-12-16** = the fine-tuned configuration below with
-  `finetune_from=15, hidden=512, epochs=15, betas=[62.5]` (`evaluation/results_posenet_e15.md`:
-  better than the frozen head on all five folds). The frozen head is
-  `--option finetune_from=null --option hidden=1024 --option epochs=30
-  --option 'betas=[500,250,125,62.5]'` (`posenet.FROZEN_HEAD`, its cached models keep their keys).
+- **posenet, the default since 2026-12-17** = the fine-tuned configuration below with
+  `finetune_from=15, hidden=512, epochs=25, lr_schedule="cosine", betas=[62.5]`
+  (`evaluation/results_posenet_cosine25.md`: PoseNet better than the 15-epoch constant-rate
+  default of 2026-12-16 on all five folds). That one is `--option epochs=15 --option
+  'lr_schedule="constant"'` (`posenet.FINETUNED_E15`; `evaluation/results_posenet_e15.md`: better
+  than the frozen head on all five folds). The frozen head is `--option finetune_from=null
+  --option hidden=1024 --option epochs=30 --option 'betas=[500,250,125,62.5]' --option
+  'lr_schedule="constant"'` (`posenet.FROZEN_HEAD`, its cached models keep their keys).
 - **posenet, frozen head** (the default before): EfficientNet-Lite0 frozen entirely (full fine-tuning of a CNN on 10k images
   x 5 folds x 4 betas is impossible on 2 cores); the trainable regression head works on
   the cached global 1280-D descriptors (not the 1280x4x8 pre-pool maps: that would need a

@@ -85,7 +85,7 @@ def test_posenet_finetune_trains_caches_and_is_deterministic(videos, tmp_path, m
     keys = {pmod.PoseNetLocalizer(_store(tmp_path), seed=s, **dict(FT, **kw)).source
             for s, kw in [(0, {}), (1, {}), (0, {"finetune_lr": 1e-3}), (0, {"aug_variants": 2}),
                           (0, {"aug_jitter": 0.1}), (0, {"finetune_from": 11}), (0, {"reduce_ch": 8}),
-                          (0, {"lr_schedule": "cosine"})]}
+                          (0, {"lr_schedule": "constant"})]}
     assert len(keys) == 8
 
 
@@ -100,16 +100,18 @@ def test_frozen_posenet_keeps_its_cache_key():
 
 def test_constant_lr_schedule_keeps_the_cached_keys_and_others_enter_them():
     """The keys of the models cached before ``lr_schedule`` existed (hashes pinned from
-    the code before it), for the frozen head and the fine-tuned 15-epoch configuration."""
+    the code before it), for the frozen head and the fine-tuned 15-epoch configuration,
+    and the default's (25 epochs, cosine: the models benchmarked on all five folds)."""
     from carttrack.cache import stable_hash
-    from carttrack.localizers.posenet import FROZEN_HEAD, PoseNetConfig, cfg_key
+    from carttrack.localizers.posenet import FINETUNED_E15, FROZEN_HEAD, PoseNetConfig, cfg_key
     ft = dict(finetune_from=15, hidden=512, epochs=15, betas=(62.5,))
-    assert stable_hash(cfg_key(PoseNetConfig(**FROZEN_HEAD))) == "ee0ed595440b6701"  # the old default
-    assert stable_hash(cfg_key(PoseNetConfig(**ft))) == "0f5a7407a63342b5"
-    assert stable_hash(cfg_key(PoseNetConfig())) == "0f5a7407a63342b5"  # the default = the benchmarked models
+    assert stable_hash(cfg_key(PoseNetConfig(**FROZEN_HEAD))) == "ee0ed595440b6701"  # the default until 2026-12-16
+    assert stable_hash(cfg_key(PoseNetConfig(**FINETUNED_E15))) == "0f5a7407a63342b5"  # ... until 2026-12-17
     assert stable_hash(cfg_key(PoseNetConfig(lr_schedule="constant", **ft))) == "0f5a7407a63342b5"
-    assert cfg_key(PoseNetConfig(lr_schedule="cosine", **ft))["lr_schedule"] == "cosine"
-    assert cfg_key(PoseNetConfig(lr_schedule="cosine", **FROZEN_HEAD))["lr_schedule"] == "cosine"
+    assert stable_hash(cfg_key(PoseNetConfig())) == "faf8c034a2914c3e"  # the default = the benchmarked models
+    assert cfg_key(PoseNetConfig())["lr_schedule"] == "cosine" and PoseNetConfig().epochs == 25
+    assert cfg_key(PoseNetConfig(**dict(ft, epochs=25)))["lr_schedule"] == "cosine"
+    assert cfg_key(PoseNetConfig(**{**FROZEN_HEAD, "lr_schedule": "cosine"}))["lr_schedule"] == "cosine"
     with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
         PoseNetConfig(lr_schedule="linear")
 
@@ -157,9 +159,9 @@ def test_frozen_head_takes_the_schedule_too():
     X = rng.normal(size=(40, 6))
     Y = np.column_stack([X[:, :2] * 3, np.cos(X[:, 2]), np.sin(X[:, 2])])
     kw = dict(hidden=8, batch=8, epochs=4, finetune_from=None)
-    c1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 1)
+    c1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="constant", **kw), 0, 1)
     s1, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="cosine", **kw), 0, 1)
-    c4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(**kw), 0, 4)
+    c4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="constant", **kw), 0, 4)
     s4, _ = train_posenet(X, Y, 62.5, PoseNetConfig(lr_schedule="cosine", **kw), 0, 4)
     assert all(np.array_equal(c1[k], s1[k]) for k in c1)
     assert not all(np.array_equal(c4[k], s4[k]) for k in c4)

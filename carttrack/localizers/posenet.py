@@ -1,13 +1,16 @@
 """POSENET 3-DOF: pose regression from the image, and 1-NN on its internal features.
 
-**The default** (since 2026-12-16, ``evaluation/results_posenet_e15.md``) fine-tunes
-EfficientNet-Lite0's last stage: ``finetune_from=15``, ``hidden=512``, ``epochs=15``,
-``betas=(62.5,)`` (below). It beat the frozen head on every one of the five
-leave-one-video-out folds, PoseNet and SVR POSENET, within the 30-minute training budget.
+**The default** (since 2026-12-17, ``evaluation/results_posenet_cosine25.md``) fine-tunes
+EfficientNet-Lite0's last stage: ``finetune_from=15``, ``hidden=512``, ``epochs=25`` with
+the cosine learning-rate decay, ``betas=(62.5,)`` (below). Pooled over the five
+leave-one-video-out folds it beat the 15-epoch constant-rate configuration before it
+(:data:`FINETUNED_E15`, ``evaluation/results_posenet_e15.md``; that one beat the frozen
+head on every fold): PoseNet 2.66 -> 2.22 m, 8.3 -> 7.5 deg (better on every fold), SVR
+POSENET 1.99 -> 1.90 m (better on four folds of five).
 
-The frozen head (:data:`FROZEN_HEAD`, the default before; pass those options, e.g.
+The frozen head (:data:`FROZEN_HEAD`, the default until 2026-12-16; pass those options, e.g.
 ``--option finetune_from=null --option hidden=1024 --option epochs=30 --option
-'betas=[500,250,125,62.5]'``, for its cached models): EfficientNet-Lite0 stays **frozen
+'betas=[500,250,125,62.5]' --option 'lr_schedule="constant"'``, for its cached models): EfficientNet-Lite0 stays **frozen
 entirely** (through its last stage and head conv) and only a regression head is trained,
 on the cached global 1280-D descriptors of :class:`carttrack.features.FeatureStore`:
 
@@ -31,8 +34,8 @@ spatial head on the (1280, 4, 8) maps (1x1 conv to ``reduce_ch`` + ReLU, flatten
 dropout, ``hidden`` + ReLU, dropout, 4); the same loss, beta / epoch selection and final
 retrain. Adam lr ``lr`` for the head and ``finetune_lr`` for the blocks.
 
-``lr_schedule`` (both paths): ``constant`` (the default: every epoch at ``lr`` /
-``finetune_lr``) or ``cosine`` (``torch.optim.lr_scheduler.CosineAnnealingLR`` stepped per
+``lr_schedule`` (both paths): ``constant`` (every epoch at ``lr`` / ``finetune_lr``) or
+``cosine`` (the default; ``torch.optim.lr_scheduler.CosineAnnealingLR`` stepped per
 epoch over ``epochs``: epoch ``e`` (0-based) runs at ``lr * (1 + cos(pi e / epochs)) / 2``,
 both parameter groups). The horizon is always ``epochs`` (the validation run's length), so
 the final retrain for the selected ``best_epoch`` epochs follows the same rates as the
@@ -75,7 +78,7 @@ LR_SCHEDULES = ("constant", "cosine")
 class PoseNetConfig:
     hidden: int = 512
     dropout: float = 0.3
-    epochs: int = 15
+    epochs: int = 25
     batch: int = 64
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -89,7 +92,7 @@ class PoseNetConfig:
     aug_scale: float = 0.85
     aug_jitter: float = 0.2
     threads: int = 2                  # torch threads while training
-    lr_schedule: str = "constant"     # or "cosine": decay to ~0 at epoch ``epochs`` (see the module doc)
+    lr_schedule: str = "cosine"       # or "constant": cosine decays to ~0 at epoch ``epochs`` (see the module doc)
 
     def __post_init__(self):
         if self.lr_schedule not in LR_SCHEDULES:
@@ -98,7 +101,9 @@ class PoseNetConfig:
 
 
 # The frozen head, the default PoseNet before 2026-12-16: these options give its cache keys.
-FROZEN_HEAD = {"finetune_from": None, "hidden": 1024, "epochs": 30, "betas": BETAS}
+FROZEN_HEAD = {"finetune_from": None, "hidden": 1024, "epochs": 30, "betas": BETAS, "lr_schedule": "constant"}
+# The fine-tuned default of 2026-12-16 (15 epochs at a constant rate): these options give its cache keys.
+FINETUNED_E15 = {"finetune_from": 15, "hidden": 512, "epochs": 15, "betas": (62.5,), "lr_schedule": "constant"}
 
 FINETUNE_KEYS = ("finetune_from", "finetune_lr", "reduce_ch", "aug_variants", "aug_scale", "aug_jitter", "threads")
 
