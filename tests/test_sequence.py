@@ -197,15 +197,8 @@ def test_sequence_settings_are_validated(tmp_path, body, key):
 def test_smoother_recovers_from_a_lost_pf_start(tmp_path, association):
     """A cart kidnapped across the store in a 20 s gap: whatever the PF start does, the
     smoothed track after the jump is right (the sequence start knows no inertia)."""
-    store = make_store()
-    rng = np.random.default_rng(5)
-    ctx = StoreContext(store.ref_pos_m, store.ref_heading_rad,
-                       calibration_pairs(store, np.random.default_rng(123), n_videos=2, n_frames=300,
-                                         outlier_prob=0.05), None, 0)
-    far = np.array([8.0, store.aisle_y_m[-1] - store.aisle_y_m[0]])
-    tr = simulate_trajectory(store, 240, rng, gaps=[(120, 20.0)], kidnaps={120: far})
+    ctx, meas, tr = _kidnap_case()
     assert np.hypot(*(tr.pos_m[120] - tr.pos_m[119])) > 4.0
-    meas = simulate_measurements(tr, store, rng, outlier_prob=0.05)
     cfg = tmp_path / "smoother.toml"
     cfg.write_text(f'[smoother]\nassociation = "{association}"\n')
     ctx.config_path = cfg
@@ -255,6 +248,8 @@ def test_sequence_transitions_do_not_depend_on_the_block_or_a_reused_buffer(monk
 
 
 def _kidnap_case():
+    """A cart kidnapped across the store in a 20 s gap: the context, the measurements
+    and the true trajectory."""
     store = make_store()
     rng = np.random.default_rng(5)
     ctx = StoreContext(store.ref_pos_m, store.ref_heading_rad,
@@ -262,7 +257,7 @@ def _kidnap_case():
                                          outlier_prob=0.05), None, 0)
     far = np.array([8.0, store.aisle_y_m[-1] - store.aisle_y_m[0]])
     tr = simulate_trajectory(store, 240, rng, gaps=[(120, 20.0)], kidnaps={120: far})
-    return ctx, simulate_measurements(tr, store, rng, outlier_prob=0.05)
+    return ctx, simulate_measurements(tr, store, rng, outlier_prob=0.05), tr
 
 
 @pytest.mark.parametrize("association", ["em", "max-mixture"])
@@ -271,7 +266,7 @@ def test_smoother_rounds_step_by_step_equal_smooth(association, tmp_path):
     does) give ``smooth``'s result after as many rounds, bit for bit, and go on from
     there as one call would."""
     from carttrack.trackers.smoother import _Rounds
-    ctx, meas = _kidnap_case()
+    ctx, meas, _ = _kidnap_case()
     cfg = tmp_path / "smoother.toml"
     cfg.write_text(f'[smoother]\nassociation = "{association}"\n')
     ctx.config_path = cfg
@@ -298,7 +293,7 @@ def test_sequence_early_drop_stops_a_start_that_cannot_catch_up(tmp_path):
     goes on as it would have, so the output is the one with the drop off, bit for bit. A
     margin that nothing exceeds drops nothing, also bit for bit."""
     from carttrack.trackers.smoother import SmootherTracker
-    ctx, meas = _kidnap_case()
+    ctx, meas, _ = _kidnap_case()
 
     class Shifted:  # the tracker's own start, its "sequence" replaced by the PF's shifted 2 m
         def __init__(self, inner):
