@@ -13,8 +13,8 @@ from carttrack.errors import ConfigError
 from carttrack.geometry.calibrate import calibrate_camera
 from carttrack.geometry.camera import PinholeCamera, floor_to_camera
 from carttrack.geometry.local_features import LocalFeatureSet, LocalFeatureStore, SiftExtractor
-from carttrack.geometry.verification import (FEW_MATCHES, OK, STATIC, PairTable, Verifier, apply_verification,
-                                             two_view, verify_pair)
+from carttrack.geometry.verification import (FEW_MATCHES, OK, STATIC, PairTable, Verifier, apply_verification, median,
+                                             ratio_matches, ratio_matches_blocks, root_sift, two_view, verify_pair)
 from carttrack.measurement import Measurements
 from carttrack.trackers.calibration import fit_measurement_model
 from carttrack.config import MeasurementConfig
@@ -358,19 +358,28 @@ def test_matching_runs_on_one_blas_thread_with_identical_results(monkeypatch):
         vids.append(v)
         sets[vid] = fs
     cam_cfg = CameraSection(calibration_pairs=30, focal_px=120.0)
-    seen = []
-    real_ratio = ver_mod.ratio_matches
+    seen, seen_blocks = [], []
+    real_ratio, real_blocks = ver_mod.ratio_matches, ver_mod.ratio_matches_blocks
+
+    def blas_threads():
+        return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
 
     def spy(sim, ratio):
-        seen.append(max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        seen.append(blas_threads())
         return real_ratio(sim, ratio)
 
+    def spy_blocks(sim, widths, ratio):
+        seen_blocks.append(blas_threads())
+        return real_blocks(sim, widths, ratio)
+
     monkeypatch.setattr(ver_mod, "ratio_matches", spy)
+    monkeypatch.setattr(ver_mod, "ratio_matches_blocks", spy_blocks)
     monkeypatch.setattr(calibrate_mod, "ratio_matches", spy)
     with threadpool_limits(limits=2, user_api="blas"):
         limited = Verifier(VerifySection(), cam).pair_table(meas, qfs, rfs)
         cam_limited = calibrate_camera(vids, FakeStore(sets), cam_cfg, VerifySection())
         assert seen and set(seen) == {1}
+        assert seen_blocks and set(seen_blocks) == {1}
         monkeypatch.setattr(ver_mod, "one_blas_thread", contextlib.nullcontext)
         monkeypatch.setattr(calibrate_mod, "one_blas_thread", contextlib.nullcontext)
         free = Verifier(VerifySection(), cam).pair_table(meas, qfs, rfs)
@@ -399,3 +408,67 @@ def test_threaded_verification_equals_one_thread(monkeypatch):
     assert (tabs[1].status == ver_mod.OK).any()
     for f in PairTable.FIELDS:
         assert np.array_equal(getattr(tabs[1], f), getattr(tabs[2], f)), f
+
+
+def _old_ratio_matches(sim, ratio):
+    """The ratio test as it was written before the block version (the reference)."""
+    if sim.shape[0] == 0 or sim.shape[1] < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows = np.arange(sim.shape[0])
+    best = np.argmax(sim, axis=1)
+    s1 = sim[rows, best]
+    sim[rows, best] = -np.inf
+    s2 = np.max(sim, axis=1)
+    keep = np.maximum(2.0 - 2.0 * s1, 0.0) < ratio * ratio * np.maximum(2.0 - 2.0 * s2, 0.0)
+    return rows[keep], best[keep]
+
+
+@pytest.mark.parametrize("widths", [[40, 40, 40], [40, 25, 40, 1, 0, 40, 25], [2], []])
+def test_ratio_matches_blocks_equal_one_block_at_a_time(widths):
+    """The block ratio test gives, per block, exactly the matches of the one-block test
+    (equal widths side by side, equal widths apart, widths 0 and 1, ties)."""
+    rng = np.random.default_rng(3)
+    raw_q = rng.integers(0, 255, (30, 128))
+    dq = root_sift(raw_q.astype(np.uint8))
+    drs = []
+    for w in widths:  # each reference image: noisy copies of some query descriptors, the rest random
+        raw = rng.integers(0, 255, (w, 128))
+        m = min(w, 15)
+        raw[:m] = np.clip(raw_q[rng.permutation(30)[:m]] + rng.integers(-8, 9, (m, 128)), 0, 255)
+        drs.append(root_sift(raw.astype(np.uint8)))
+    if len(drs) > 2 and widths[0] == widths[1]:
+        drs[1][: widths[1] // 2] = drs[0][: widths[1] // 2]  # duplicated descriptors: ties in the maximum
+    big = dq @ np.concatenate(drs).T if widths and sum(widths) else np.zeros((30, 0), np.float32)
+    off = np.cumsum([0] + widths)
+    want = [_old_ratio_matches(big[:, off[n]:off[n + 1]].copy(), 0.8) for n in range(len(widths))]
+    got = ratio_matches_blocks(big.copy(), widths, 0.8)
+    assert len(got) == len(want)
+    for (gq, gr), (wq, wr) in zip(got, want):
+        assert np.array_equal(gq, wq) and np.array_equal(gr, wr)
+    assert any(len(g[0]) for g in got) or not sum(widths) or max(widths) < 2
+    one = big[:, : widths[0]].copy() if widths else np.zeros((30, 0), np.float32)
+    for a, b in zip(ratio_matches(one.copy(), 0.8), _old_ratio_matches(one.copy(), 0.8)):
+        assert np.array_equal(a, b)
+
+
+def test_median_is_numpys_bit_for_bit():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 10, 11, 300):
+        a = rng.normal(size=n) * 1e3
+        assert median(a) == float(np.median(a))
+        t = np.round(a)  # ties
+        assert median(t) == float(np.median(t))
+    assert np.isnan(median(np.array([1.0, np.nan, 2.0])))
+
+
+def test_verifier_root_sift_memo_is_bounded_and_exact(monkeypatch):
+    import carttrack.geometry.verification as ver_mod
+    monkeypatch.setattr(ver_mod, "ROOT_SIFT_MEMO", 3)
+    v = Verifier(VerifySection(), PinholeCamera(focal_px=TRUE_F))
+    rng = np.random.default_rng(1)
+    descs = {f"r{i}": rng.integers(0, 255, (20, 128)).astype(np.uint8) for i in range(5)}
+    for name, d in descs.items():
+        assert np.array_equal(v._root_sift_ref(name, d), root_sift(d))
+    assert list(v._root) == ["r2", "r3", "r4"]
+    first = v._root_sift_ref("r3", descs["r3"])
+    assert first is v._root_sift_ref("r3", descs["r3"]) and list(v._root) == ["r2", "r4", "r3"]

@@ -31,8 +31,9 @@ pairs are computed once.
 from __future__ import annotations
 
 import logging
+import threading
 import time
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -52,6 +53,7 @@ log = logging.getLogger(__name__)
 RANSAC_METHODS = {"usac_fast": cv2.USAC_FAST, "usac_default": cv2.USAC_DEFAULT, "usac_magsac": cv2.USAC_MAGSAC,
                   "ransac": cv2.RANSAC}
 VERIFY_THREADS = 2  # frames verified side by side by Verifier._fill (same results as one thread)
+ROOT_SIFT_MEMO = 128  # reference images whose RootSIFT a Verifier keeps (most recent; ~150 KB each at 300 keypoints)
 # pair status codes
 OK, FEW_MATCHES, RANSAC_FAILED, STATIC, NO_PARALLAX, YAW_TOO_LARGE = range(6)
 
@@ -95,13 +97,60 @@ def ratio_matches(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray
     matrix is overwritten."""
     if sim.shape[0] == 0 or sim.shape[1] < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    keep, best = _ratio_keep(sim[:, None, :], ratio)
     rows = np.arange(sim.shape[0])
-    best = np.argmax(sim, axis=1)
-    s1 = sim[rows, best]
-    sim[rows, best] = -np.inf
-    s2 = np.max(sim, axis=1)
+    return rows[keep[:, 0]], best[keep[:, 0], 0]
+
+
+def _ratio_keep(sim3: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ratio test of (n_q, m, n_r) similarities, m reference images of n_r >= 2
+    descriptors side by side: (n_q, m) kept and best reference index. The array is
+    overwritten. Per (row, image) the same operations as one image alone: the first
+    maximum, the maximum of the rest."""
+    best = np.argmax(sim3, axis=2)
+    b = best[:, :, None]
+    s1 = np.take_along_axis(sim3, b, axis=2)[:, :, 0]
+    np.put_along_axis(sim3, b, -np.inf, axis=2)
+    s2 = np.max(sim3, axis=2)
     keep = np.maximum(2.0 - 2.0 * s1, 0.0) < ratio * ratio * np.maximum(2.0 - 2.0 * s2, 0.0)
-    return rows[keep], best[keep]
+    return keep, best
+
+
+def ratio_matches_blocks(sim: np.ndarray, widths: list[int], ratio: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`ratio_matches` of each column block of ``sim`` (blocks of ``widths``
+    columns, in order): the same matches, with one pass over the blocks of equal width
+    instead of one per block. ``sim`` is overwritten."""
+    out: list = [None] * len(widths)
+    off = np.cumsum([0] + list(widths))
+    rows = np.arange(sim.shape[0])
+    groups: dict[int, list[int]] = {}
+    for n, w in enumerate(widths):
+        groups.setdefault(int(w), []).append(n)
+    for w, blocks in groups.items():
+        if sim.shape[0] == 0 or w < 2:
+            for n in blocks:
+                out[n] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            continue
+        run = all(off[blocks[i + 1]] == off[blocks[i]] + w for i in range(len(blocks) - 1))
+        if run:  # contiguous blocks of one width: a (n_q, m, w) view
+            sim3 = sim[:, off[blocks[0]]:off[blocks[0]] + w * len(blocks)].reshape(sim.shape[0], len(blocks), w)
+        else:
+            sim3 = np.stack([sim[:, off[n]:off[n] + w] for n in blocks], axis=1)
+        keep, best = _ratio_keep(sim3, ratio)
+        for m, n in enumerate(blocks):
+            out[n] = (rows[keep[:, m]], best[keep[:, m], m])
+    return out
+
+
+def median(a: np.ndarray) -> float:
+    """``np.median`` of a 1-D array of finite values, the same value bit for bit,
+    without its general machinery (it is called per pair)."""
+    n = len(a)
+    if n == 0 or not np.isfinite(a).all():
+        return float(np.median(a))
+    s = np.sort(a)
+    h = n // 2
+    return float(s[h]) if n % 2 else float((s[h - 1] + s[h]) / 2.0)
 
 
 def bf_matches(dq: np.ndarray, dr: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
@@ -122,7 +171,7 @@ def two_view(pts_r: np.ndarray, pts_q: np.ndarray, camera: PinholeCamera, cfg: V
     pts_r = np.ascontiguousarray(pts_r, np.float64)
     pts_q = np.ascontiguousarray(pts_q, np.float64)
     flow = np.linalg.norm(pts_q - pts_r, axis=1)
-    if np.median(flow) < cfg.static_flow_px:  # the same view: no rotation, no baseline to speak of
+    if median(flow) < cfg.static_flow_px:  # the same view: no rotation, no baseline to speak of
         still = int(np.sum(flow < max(2 * cfg.static_flow_px, cfg.ransac_threshold_px)))
         return PairGeometry(n, still, 0.0, 0.0, True, False, STATIC)
     K = camera.matrix
@@ -158,7 +207,7 @@ def two_view(pts_r: np.ndarray, pts_q: np.ndarray, camera: PinholeCamera, cfg: V
     z = pr[:, 2]
     ok = np.abs(z) > 1e-9
     par = np.linalg.norm(pts_q[inl][ok] - pr[ok, :2] / z[ok, None], axis=1) if ok.any() else np.zeros(1)
-    if np.median(par) < cfg.min_parallax_px:
+    if median(par) < cfg.min_parallax_px:
         return PairGeometry(n, n_in, yaw, 0.0, True, False, NO_PARALLAX)
     bearing = raw_bearing_rad(R, t)
     if not np.isfinite(bearing):
@@ -276,6 +325,24 @@ class Verifier:
         self.feature_params = feature_params or {}
         self._memo: dict[tuple[str, str], PairGeometry] = {}
         self.timing = defaultdict(float)  # seconds and counts: "pairs", "frames", "match_s", "geometry_s"
+        # RootSIFT of the reference images seen last (consecutive frames share most candidates)
+        self._root: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._root_lock = threading.Lock()
+
+    def _root_sift_ref(self, name: str, desc: np.ndarray) -> np.ndarray:
+        """:func:`root_sift` of reference image ``name``'s descriptors, memoised (the
+        same array as computing it again)."""
+        with self._root_lock:
+            r = self._root.get(name)
+            if r is not None:
+                self._root.move_to_end(name)
+                return r
+        r = root_sift(desc)
+        with self._root_lock:
+            self._root[name] = r
+            while len(self._root) > ROOT_SIFT_MEMO:
+                self._root.popitem(last=False)
+        return r
 
     def pair_params(self) -> dict:
         c = asdict(self.cfg)
@@ -354,10 +421,10 @@ class Verifier:
         if todo and dq is not None and cfg.matcher == "matmul" and len(kq) >= cfg.min_matches:
             t0 = time.perf_counter()
             feats = [refs.get(int(meas.ref_index[i, j])) for j in todo]
-            dr = [root_sift(d) for _, d in feats]
+            dr = [self._root_sift_ref(cand[i, j], d) for j, (_, d) in zip(todo, feats)]
             big = dq @ np.concatenate(dr).T if sum(len(d) for d in dr) else np.zeros((len(dq), 0), np.float32)
-            off = np.cumsum([0] + [len(d) for d in dr])
-            sims = {j: (feats[n][0], big[:, off[n]:off[n + 1]]) for n, j in enumerate(todo)}
+            matched = ratio_matches_blocks(big, [len(d) for d in dr], cfg.ratio)
+            sims = {j: (feats[n][0], matched[n]) for n, j in enumerate(todo)}
             timing["match_s"] += time.perf_counter() - t0
         n_ver = 0
         for j in range(k):
@@ -370,13 +437,10 @@ class Verifier:
                 if cfg.stop_after_verified and n_ver >= cfg.stop_after_verified:
                     continue
                 if j in sims:
-                    kr = sims[j][0]
-                    t0 = time.perf_counter()
-                    iq, ir = ratio_matches(sims[j][1], cfg.ratio)
+                    kr, (iq, ir) = sims[j]
                     t1 = time.perf_counter()
                     g = two_view(kr[ir], kq[iq], self.camera, cfg) if len(kr) >= cfg.min_matches else \
                         PairGeometry.failed(0, FEW_MATCHES)
-                    timing["match_s"] += t1 - t0
                     timing["geometry_s"] += time.perf_counter() - t1
                 else:
                     kr, dr_raw = refs.get(int(meas.ref_index[i, j]))
