@@ -97,16 +97,20 @@ def ratio_matches(sim: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray
     matrix is overwritten."""
     if sim.shape[0] == 0 or sim.shape[1] < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    keep, best = _ratio_keep(sim[:, None, :], ratio)
     rows = np.arange(sim.shape[0])
-    return rows[keep[:, 0]], best[keep[:, 0], 0]
+    best = np.argmax(sim, axis=1)
+    s1 = sim[rows, best]
+    sim[rows, best] = -np.inf
+    s2 = np.max(sim, axis=1)
+    keep = np.maximum(2.0 - 2.0 * s1, 0.0) < ratio * ratio * np.maximum(2.0 - 2.0 * s2, 0.0)
+    return rows[keep], best[keep]
 
 
 def _ratio_keep(sim3: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
     """The ratio test of (n_q, m, n_r) similarities, m reference images of n_r >= 2
     descriptors side by side: (n_q, m) kept and best reference index. The array is
-    overwritten. Per (row, image) the same operations as one image alone: the first
-    maximum, the maximum of the rest."""
+    overwritten. Per (row, image) the same operations as :func:`ratio_matches` on that
+    image alone (the first maximum, the maximum of the rest), with fewer calls."""
     best = np.argmax(sim3, axis=2)
     b = best[:, :, None]
     s1 = np.take_along_axis(sim3, b, axis=2)[:, :, 0]
