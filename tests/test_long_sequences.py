@@ -15,13 +15,13 @@ import pytest
 
 from carttrack.config import ConfigError, PFConfig, load_config
 from carttrack.trackers import StoreContext, make_tracker
-from carttrack.trackers import smoother as smoother_mod
+from carttrack.trackers import factor_graph as graph_mod
 from carttrack.trackers.map_prior import MapPrior
 from carttrack.trackers.motion import reverse_penalty
 from simulate import (calibration_pairs, make_store, simulate_measurements,
                       simulate_trajectory)
 from carttrack.trackers.resampler import SystematicResampler
-from carttrack.trackers.smoother import elimination_ordering
+from carttrack.trackers.factor_graph import elimination_ordering
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_smoother_with_the_nested_order_equals_frame_order(ctx, seq, monkeypatch
     marginals, are the same (to solver precision) as with frame order."""
     _, meas = seq
     ref = make_tracker("smoother", ctx).track(meas)
-    monkeypatch.setattr(smoother_mod, "CHAIN_ORDER_MAX_FRAMES", 16)
+    monkeypatch.setattr(graph_mod, "CHAIN_ORDER_MAX_FRAMES", 16)
     nested = make_tracker("smoother", ctx).track(meas)
     np.testing.assert_allclose(nested.pos_m, ref.pos_m, atol=1e-5)
     np.testing.assert_allclose(np.cos(nested.heading_rad - ref.heading_rad), 1.0, atol=1e-9)
@@ -76,7 +76,7 @@ def test_covariances_equal_gtsam_marginals(ctx, seq):
     pf = tr.pf.run(meas, terms)
     r = tr.smooth(meas, terms, np.column_stack([pf.pos_m, pf.heading_rad]), 2)
     m = gtsam.Marginals(r.graph, r.values)
-    want = np.array([smoother_mod.local_to_global_cov(m.marginalCovariance(i), r.est[i, 2])
+    want = np.array([graph_mod.local_to_global_cov(m.marginalCovariance(i), r.est[i, 2])
                      for i in range(len(meas))])
     np.testing.assert_allclose(tr.covariances(r), want, atol=1e-9)
 
@@ -242,7 +242,7 @@ def test_objective_is_the_same_for_every_start(ctx, seq):
     a = np.column_stack([pf.pos_m, pf.heading_rad])
     b = a.copy()
     b[:3, 0] += 20.0
-    fac = smoother_mod._Factors(tr.cfg, terms, meas.t_s)
+    fac = graph_mod._Factors(tr.cfg, terms, meas.t_s)
     for init in (a, b):
         r = tr.smooth(meas, terms, init, 1)
         g = gtsam.NonlinearFactorGraph()

@@ -8,7 +8,7 @@ import pytest
 
 from carttrack.config import ConfigError, load_config
 from carttrack.trackers import StoreContext, make_tracker
-from carttrack.trackers.smoother import elimination_ordering, optimizer_params
+from carttrack.trackers.factor_graph import elimination_ordering, optimizer_params
 from simulate import make_store, simulate_measurements, simulate_trajectory, store_context
 
 

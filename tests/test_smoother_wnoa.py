@@ -17,7 +17,7 @@ from carttrack.errors import ConfigError
 from carttrack.measurement import Measurements
 from carttrack.odometry import Odometry
 from carttrack.trackers import StoreContext, make_tracker
-from carttrack.trackers.smoother import elimination_ordering, velocities_of, velocity_key
+from carttrack.trackers.factor_graph import elimination_ordering, velocities_of, velocity_key
 
 SPEED_MPS = 0.9  # 0.3 m per frame at 3 fps
 TURN_RADIUS_M = 6.0

@@ -189,7 +189,7 @@ def test_smoother_motion_graph_is_built_once_unless_the_odometry_gate_is_on(tmp_
 
     from simulate import simulate_odometry
 
-    from carttrack.trackers.smoother import relative_pose
+    from carttrack.trackers.factor_graph import relative_pose
     store = make_store()
     rng = np.random.default_rng(8)
     truth = simulate_trajectory(store, 120, rng)

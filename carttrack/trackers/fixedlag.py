@@ -10,7 +10,8 @@ from ..config import SmootherConfig
 from ..errors import ConfigError
 from ..measurement import Measurements, Trajectory
 from .common import ensure_psd
-from .smoother import SmootherTracker, cleaned, local_to_global_cov
+from .factor_graph import local_to_global_cov
+from .smoother import SmootherTracker, cleaned
 
 
 class FixedLagSmootherTracker(SmootherTracker):

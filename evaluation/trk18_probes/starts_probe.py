@@ -25,7 +25,8 @@ from carttrack.angles import wrap_rad
 from carttrack.cache import default_cache_dir
 from carttrack.data import load_dataset
 from carttrack.protocol import evaluate_lovo
-from carttrack.trackers.smoother import SmootherTracker, velocities_of
+from carttrack.trackers.factor_graph import velocities_of
+from carttrack.trackers.smoother import SmootherTracker
 
 RECORDS: dict = {}
 _track = SmootherTracker.track
