@@ -123,7 +123,7 @@ def _ratio_keep(sim3: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]
 def ratio_matches_blocks(sim: np.ndarray, widths: list[int], ratio: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """:func:`ratio_matches` of each column block of ``sim`` (blocks of ``widths``
     columns, in order): the same matches, with one pass over the blocks of equal width
-    instead of one per block. ``sim`` is overwritten."""
+    instead of one per block. ``sim`` may be overwritten."""
     out: list = [None] * len(widths)
     off = np.cumsum([0] + list(widths))
     rows = np.arange(sim.shape[0])
