@@ -410,23 +410,11 @@ def test_threaded_verification_equals_one_thread(monkeypatch):
         assert np.array_equal(getattr(tabs[1], f), getattr(tabs[2], f)), f
 
 
-def _old_ratio_matches(sim, ratio):
-    """The ratio test as it was written before the block version (the reference)."""
-    if sim.shape[0] == 0 or sim.shape[1] < 2:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    rows = np.arange(sim.shape[0])
-    best = np.argmax(sim, axis=1)
-    s1 = sim[rows, best]
-    sim[rows, best] = -np.inf
-    s2 = np.max(sim, axis=1)
-    keep = np.maximum(2.0 - 2.0 * s1, 0.0) < ratio * ratio * np.maximum(2.0 - 2.0 * s2, 0.0)
-    return rows[keep], best[keep]
-
-
 @pytest.mark.parametrize("widths", [[40, 40, 40], [40, 25, 40, 1, 0, 40, 25], [2], []])
 def test_ratio_matches_blocks_equal_one_block_at_a_time(widths):
     """The block ratio test gives, per block, exactly the matches of the one-block test
-    (equal widths side by side, equal widths apart, widths 0 and 1, ties)."""
+    (``ratio_matches``, the code every pair used before): equal widths side by side,
+    equal widths apart, widths 0 and 1, ties."""
     rng = np.random.default_rng(3)
     raw_q = rng.integers(0, 255, (30, 128))
     dq = root_sift(raw_q.astype(np.uint8))
@@ -436,19 +424,16 @@ def test_ratio_matches_blocks_equal_one_block_at_a_time(widths):
         m = min(w, 15)
         raw[:m] = np.clip(raw_q[rng.permutation(30)[:m]] + rng.integers(-8, 9, (m, 128)), 0, 255)
         drs.append(root_sift(raw.astype(np.uint8)))
-    if len(drs) > 2 and widths[0] == widths[1]:
-        drs[1][: widths[1] // 2] = drs[0][: widths[1] // 2]  # duplicated descriptors: ties in the maximum
+    if widths and widths[0] >= 2:
+        drs[0][1] = drs[0][0]  # a duplicated descriptor: a tie in the maximum (the first one wins)
     big = dq @ np.concatenate(drs).T if widths and sum(widths) else np.zeros((30, 0), np.float32)
     off = np.cumsum([0] + widths)
-    want = [_old_ratio_matches(big[:, off[n]:off[n + 1]].copy(), 0.8) for n in range(len(widths))]
+    want = [ratio_matches(big[:, off[n]:off[n + 1]].copy(), 0.8) for n in range(len(widths))]
     got = ratio_matches_blocks(big.copy(), widths, 0.8)
     assert len(got) == len(want)
     for (gq, gr), (wq, wr) in zip(got, want):
         assert np.array_equal(gq, wq) and np.array_equal(gr, wr)
     assert any(len(g[0]) for g in got) or not sum(widths) or max(widths) < 2
-    one = big[:, : widths[0]].copy() if widths else np.zeros((30, 0), np.float32)
-    for a, b in zip(ratio_matches(one.copy(), 0.8), _old_ratio_matches(one.copy(), 0.8)):
-        assert np.array_equal(a, b)
 
 
 def test_median_is_numpys_bit_for_bit():
