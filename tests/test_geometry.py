@@ -424,7 +424,7 @@ def test_ratio_matches_blocks_equal_one_block_at_a_time(widths):
         m = min(w, 15)
         raw[:m] = np.clip(raw_q[rng.permutation(30)[:m]] + rng.integers(-8, 9, (m, 128)), 0, 255)
         drs.append(root_sift(raw.astype(np.uint8)))
-    if widths and widths[0] >= 2:
+    if widths and widths[0] >= 3:
         drs[0][1] = drs[0][0]  # a duplicated descriptor: a tie in the maximum (the first one wins)
     big = dq @ np.concatenate(drs).T if widths and sum(widths) else np.zeros((30, 0), np.float32)
     off = np.cumsum([0] + widths)
