@@ -152,13 +152,17 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
 - **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (`hidden`-D: 512 by default, 1024 frozen head; after ReLU,
   L2-normalised) of the final head.
 - **svr-triplet / svr-posenet**: four RBF `sklearn.svm.SVR` (x, y, u, v; standardised
-  targets; tube 0.1 m for x, y and 0.05 for u, v), (u, v) renormalised. C in {1, 10, 100}
-  and gamma in {0.125, 0.5, 2, 8} / (median squared feature distance) per target by
-  grouped cross-validation (one fold per training video, MSE) on 1,500 frames drawn at
-  random from the training videos, using the validation feature model (trained without
-  the validation video); final SVRs on every reference frame with the final feature model.
-  The CV features come from a model that saw those videos, so the CV is optimistic (the
-  calibration below is not).
+  targets; tube 0.1 m for x, y and 0.05 for u, v), (u, v) renormalised. Since 2026-12-17
+  (`evaluation/results_svr_selection.md`, `select="validation"`): C in {0.3, 1, 3, 10, 30,
+  100, 300} and gamma in {0.125, 0.25, 0.5, 1, 2, 4, 8} / (median squared feature distance)
+  per target, each fitted on 3,000 frames drawn at random from the training videos (the
+  validation feature model's features) and scored by MSE on every frame of the validation
+  video, whose features come from a model that never saw it (as the test video's come from
+  the final model). Before (`select="cv"`, `svr.LEGACY_CV`): C in {1, 10, 100}, gamma in
+  {0.125, 0.5, 2, 8}, grouped cross-validation (one fold per training video, MSE) on 1,500
+  frames: its features come from a model that saw those videos, so the CV was optimistic
+  and chose edges of its grid. Final SVRs on every reference frame with the final feature
+  model.
 - **Regression covariances** (K=1 measurements): a constant (3, 3) covariance of the
   residuals (dx, dy, dheading) on the held-out validation video, from a model trained
   without it (the residuals are stored with the model): by default (`cov_method="mcd"`)
@@ -320,8 +324,11 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
             if "report" in info:
                 rep = info["report"]
                 sel.append(f"| {name} | {v} | " + ", ".join(
-                    f"{t}: C={rep[t]['C']:g}, gamma={rep[t]['gamma']:g}" for t in ("x", "y", "u", "v"))
-                    + f" (gamma unit {rep['gamma_unit']:.3g}) |")
+                    f"{t}: C={rep[t]['C']:g}, gamma={rep[t]['gamma']:g}"
+                    + (f" (edge: {', '.join(rep[t]['edge'])})" if rep[t].get("edge") else "") for t in ("x", "y", "u", "v"))
+                    + f" (gamma unit {rep['gamma_unit']:.3g}; selected by "
+                    + ("validation-video MSE" if rep.get("select") == "validation" else "grouped CV")
+                    + (f", {rep['select_cpu_s']:.0f} CPU s" if "select_cpu_s" in rep else "") + ") |")
             if "cov" in info:
                 c = np.asarray(info["cov"])
                 sel.append(f"| {name} | {v} | calibrated sigma x={np.sqrt(c[0, 0]):.2f} m, y={np.sqrt(c[1, 1]):.2f} m, "

@@ -9,18 +9,33 @@ Fitting (on the fold's reference videos only):
 
 1. the feature provider returns a *validation model* (trained without the
    validation video, the last reference video) and the final model;
-2. grid search of C and gamma for every target on the validation model's features of
-   the training videos: ``C in c_grid``, ``gamma = g / median squared distance`` for
-   ``g in gamma_grid``, scored by mean squared error in grouped cross-validation
-   (one fold per training video, so a fold's test frames come from an unseen video),
-   on ``grid_samples`` frames drawn uniformly (seeded);
+2. C and gamma per target, ``C in c_grid``, ``gamma = g / median squared distance`` for
+   ``g in gamma_grid``, on ``grid_samples`` frames of the training videos drawn uniformly
+   (seeded), with the validation model's features. ``select`` says how:
+
+   * ``"validation"`` (the default since 2026-12-17, ``evaluation/results_svr_selection.md``):
+     every (C, gamma) is fitted on those frames and scored by mean squared error (standardised
+     units) on **every frame of the validation video**. Its features come from a model that
+     never saw it, as the test video's come from the final model: the score has the shift
+     between in-sample (training) and out-of-sample (query) features that the final SVRs meet.
+   * ``"cv"`` (the default before): grouped cross-validation, one fold per training video,
+     scored by mean squared error. The features of every CV fold are in-sample (the feature
+     model was trained on all those videos), so this score is biased: it chose the grid's
+     lowest C for SVR POSENET and its highest for SVR TRIPLET.
+
+   Ties go to the smaller gamma, then the smaller C (the first minimum in grid order);
 3. the SVRs with the chosen (C, gamma) fitted on the training videos predict the
-   validation video: its residuals calibrate the covariance;
+   validation video: its residuals calibrate the covariance (with ``select="validation"``
+   the same video also chose (C, gamma): one selection among ``len(c_grid) *
+   len(gamma_grid)`` per target, a small optimism);
 4. the final SVRs are fitted on the final model's features of every reference frame
    (at most ``fit_samples``, an even stride, if set).
 
 The fitted SVRs are stored as arrays (support vectors, dual coefficients,
-intercept, gamma) under ``CACHE/models`` and evaluated with numpy.
+intercept, gamma) under ``CACHE/models`` and evaluated with numpy. The cache key holds
+every option but ``cov_method``; ``select="cv"`` stays out of it, so with
+:data:`LEGACY_CV` (the grids and samples of the old default) the SVRs cached before the
+option existed keep their keys.
 """
 from __future__ import annotations
 
@@ -41,18 +56,25 @@ from .training import COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov
 log = logging.getLogger(__name__)
 
 TARGETS = ("x", "y", "u", "v")
+SELECT_METHODS = ("validation", "cv")
 
 
 @dataclass(frozen=True)
 class SVRConfig:
-    c_grid: tuple = (1.0, 10.0, 100.0)
-    gamma_grid: tuple = (0.125, 0.5, 2.0, 8.0)
+    c_grid: tuple = (0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0)
+    gamma_grid: tuple = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
     eps_m: float = 0.1
     eps_uv: float = 0.05
-    grid_samples: int = 1500
+    grid_samples: int = 3000
     fit_samples: int | None = None
     cache_mb: float = 500.0
+    select: str = "validation"  # "validation" or "cv" (see the module docstring)
     cov_method: str = DEFAULT_COV_METHOD  # calibration of the covariance (training.calibrate_cov); not a model key
+
+
+# The default until 2026-12-17: grouped CV on 1,500 frames over a 3 x 4 grid (its SVRs keep their cache keys).
+LEGACY_CV = {"c_grid": (1.0, 10.0, 100.0), "gamma_grid": (0.125, 0.5, 2.0, 8.0), "grid_samples": 1500,
+             "select": "cv"}
 
 
 def median_sq_dist(X: np.ndarray, rng: np.random.Generator, n: int = 1000) -> float:
@@ -134,8 +156,66 @@ def grid_search(X: np.ndarray, Y: np.ndarray, groups: np.ndarray, cfg: SVRConfig
         else:  # one training video: no grouped CV possible, take the grid's centre
             C, gamma = grid["C"][len(grid["C"]) // 2], grid["gamma"][len(grid["gamma"]) // 2]
             report[t] = {"C": C, "gamma": gamma / g0, "cv_mse_std_units": None}
+        report[t]["edge"] = _edges(grid["gamma"].index(gamma), grid["C"].index(C), len(grid["gamma"]), len(grid["C"]))
         chosen.append((float(C), float(gamma)))
     report["gamma_unit"] = g0
+    report["select"] = "cv"
+    return chosen, report
+
+
+def _edges(a: int, b: int, n_gamma: int, n_c: int) -> list[str]:
+    """Which edges of the grid the choice (gamma index a, C index b) sits on."""
+    out = []
+    if n_c > 1 and b == 0:
+        out.append("lowest C")
+    if n_c > 1 and b == n_c - 1:
+        out.append("highest C")
+    if n_gamma > 1 and a == 0:
+        out.append("lowest gamma")
+    if n_gamma > 1 and a == n_gamma - 1:
+        out.append("highest gamma")
+    return out
+
+
+def validation_search(X: np.ndarray, Y: np.ndarray, Xval: np.ndarray, Yval: np.ndarray, cfg: SVRConfig,
+                      rng: np.random.Generator) -> tuple[list[tuple[float, float]], dict]:
+    """Best (C, gamma) per target by mean squared error (standardised units) on a held-out
+    video: every grid point is fitted on ``grid_samples`` frames of (X, Y) drawn uniformly
+    and predicts every frame of (Xval, Yval). One kernel matrix per gamma serves every C and
+    target (``SVR(kernel="precomputed")``: the same fit as ``kernel="rbf"``)."""
+    from sklearn.metrics.pairwise import rbf_kernel
+    from sklearn.svm import SVR
+    if len(Xval) == 0:
+        raise ValueError("validation selection needs frames in the validation video")
+    n = min(cfg.grid_samples, len(X))
+    idx = np.sort(rng.choice(len(X), size=n, replace=False))
+    Xs, Ys = np.asarray(X[idx], np.float64), Y[idx]
+    Xv = np.asarray(Xval, np.float64)
+    mu, sd = Ys.mean(0), Ys.std(0) + 1e-9
+    Z, Zv = (Ys - mu) / sd, (np.asarray(Yval, float) - mu) / sd
+    g0 = 1.0 / median_sq_dist(Xs, rng)
+    cs, gs = [float(c) for c in cfg.c_grid], [float(g) for g in cfg.gamma_grid]
+    mse = np.empty((len(TARGETS), len(gs), len(cs)))
+    for a, g in enumerate(gs):
+        K = rbf_kernel(Xs, Xs, gamma=g * g0)
+        Kv = rbf_kernel(Xv, Xs, gamma=g * g0)
+        for b, C in enumerate(cs):
+            for j in range(len(TARGETS)):
+                eps = (cfg.eps_m if j < 2 else cfg.eps_uv) / sd[j]
+                m = SVR(kernel="precomputed", C=C, epsilon=eps, cache_size=cfg.cache_mb).fit(K, Z[:, j])
+                mse[j, a, b] = float(np.mean((m.predict(Kv) - Zv[:, j]) ** 2))
+    chosen, report = [], {}
+    for j, t in enumerate(TARGETS):
+        a, b = np.unravel_index(int(np.argmin(mse[j])), mse[j].shape)
+        C, g = cs[b], gs[a]
+        edges = _edges(a, b, len(gs), len(cs))
+        if edges:
+            log.warning("SVR %s: validation choice C=%g, gamma=%g is on the grid's edge (%s)", t, C, g,
+                        ", ".join(edges))
+        report[t] = {"C": C, "gamma": g, "val_mse_std_units": float(mse[j, a, b]), "edge": edges}
+        chosen.append((C, g * g0))
+    report.update(gamma_unit=g0, select="validation", grid_frames=int(n), val_frames=int(len(Xv)),
+                  val_mse={"C": cs, "gamma": gs, "mse": np.round(mse, 5).tolist()})
     return chosen, report
 
 
@@ -154,6 +234,14 @@ class SVRLocalizer:
         self.cfg = SVRConfig(**cfg)
         if self.cfg.cov_method not in COV_METHODS:
             raise ValueError(f"unknown cov_method {self.cfg.cov_method!r}; choose from {', '.join(COV_METHODS)}")
+        if self.cfg.select not in SELECT_METHODS:
+            raise ValueError(f"unknown SVR select {self.cfg.select!r}; choose from {', '.join(SELECT_METHODS)}")
+        for key in ("c_grid", "gamma_grid"):
+            grid = getattr(self.cfg, key)
+            if not grid or min(grid) <= 0:
+                raise ValueError(f"SVR {key} must be a non-empty list of positive numbers (got {list(grid)})")
+        if int(self.cfg.grid_samples) < 2:
+            raise ValueError(f"SVR grid_samples must be at least 2 (got {self.cfg.grid_samples})")
         self.models = ModelCache(cache_dir if cache_dir is not None else provider.store.cache_dir)
         self.progress = progress
         self.svr: _SVRSet | None = None
@@ -167,6 +255,8 @@ class SVRLocalizer:
     def train_params(self) -> dict:
         cfg = asdict(self.cfg)
         cfg.pop("cov_method")  # the covariance is calibrated from the stored validation residuals
+        if cfg["select"] == "cv":  # the selection before the option existed: the old keys
+            cfg.pop("select")
         return {"cfg": cfg, "seed": self.seed, "provider": self.provider.train_params(), "v": 1}
 
     @property
@@ -198,13 +288,18 @@ class SVRLocalizer:
             rng = np.random.default_rng(self.seed)
             Xtr = np.concatenate([val_feat(v) for v in train_v])
             Ytr = labels_xyuv(train_v)
-            groups = np.concatenate([np.full(len(v), v.video_id) for v in train_v])
-            params, report = grid_search(Xtr, Ytr, groups, self.cfg, rng)
+            Xval = val_feat(val_v)
+            if self.cfg.select == "cv":
+                groups = np.concatenate([np.full(len(v), v.video_id) for v in train_v])
+                params, report = grid_search(Xtr, Ytr, groups, self.cfg, rng)
+            else:
+                params, report = validation_search(Xtr, Ytr, Xval, labels_xyuv([val_v]), self.cfg, rng)
+            report["select_cpu_s"] = time.process_time() - t0
             if self.progress:
                 print(f"  {self.name} grid search: " + ", ".join(
                     f"{t}: C={report[t]['C']:g} gamma={report[t]['gamma']:g}" for t in TARGETS), flush=True)
             val_svr = _SVRSet.fit(*self._subsample(Xtr, Ytr), params, self.cfg)
-            pos, head = xyuv_to_pose(val_svr.predict(val_feat(val_v)))
+            pos, head = xyuv_to_pose(val_svr.predict(Xval))
             val_res = residuals(pos, head, val_v)
             cov = calibrate_cov(val_res, seed=self.seed)
             X = np.concatenate([feat(v) for v in reference])
