@@ -152,13 +152,14 @@ images+labels>` (atomic writes) and training is seeded (torch, numpy).
 - **posenet-nn**: cosine 1-NN on PoseNet's penultimate activations (`hidden`-D: 512 by default, 1024 frozen head; after ReLU,
   L2-normalised) of the final head.
 - **svr-triplet / svr-posenet**: four RBF `sklearn.svm.SVR` (x, y, u, v; standardised
-  targets; tube 0.1 m for x, y and 0.05 for u, v), (u, v) renormalised. Since 2026-12-17
-  (`evaluation/results_svr_selection.md`, `select="validation"`): C in {0.3, 1, 3, 10, 30,
+  targets; tube 0.1 m for x, y and 0.05 for u, v), (u, v) renormalised. svr-posenet since
+  2026-12-17 (`evaluation/results_svr_selection.md`, `select="validation"`): C in {0.3, 1, 3, 10, 30,
   100, 300} and gamma in {0.125, 0.25, 0.5, 1, 2, 4, 8} / (median squared feature distance)
   per target, each fitted on 3,000 frames drawn at random from the training videos (the
   validation feature model's features) and scored by MSE on every frame of the validation
   video, whose features come from a model that never saw it (as the test video's come from
-  the final model). Before (`select="cv"`, `svr.LEGACY_CV`): C in {1, 10, 100}, gamma in
+  the final model). svr-triplet, and svr-posenet before (`select="cv"`, `svr.LEGACY_CV`; svr-triplet
+  keeps it, `svr.ROW_DEFAULTS`: the validation selection was 0.03 m worse for it pooled): C in {1, 10, 100}, gamma in
   {0.125, 0.5, 2, 8}, grouped cross-validation (one fold per training video, MSE) on 1,500
   frames: its features come from a model that saw those videos, so the CV was optimistic
   and chose edges of its grid. Final SVRs on every reference frame with the final feature

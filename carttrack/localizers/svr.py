@@ -13,12 +13,13 @@ Fitting (on the fold's reference videos only):
    ``g in gamma_grid``, on ``grid_samples`` frames of the training videos drawn uniformly
    (seeded), with the validation model's features. ``select`` says how:
 
-   * ``"validation"`` (the default since 2026-12-17, ``evaluation/results_svr_selection.md``):
+   * ``"validation"`` (SVR POSENET's default since 2026-12-17, ``evaluation/results_svr_selection.md``):
      every (C, gamma) is fitted on those frames and scored by mean squared error (standardised
      units) on **every frame of the validation video**. Its features come from a model that
      never saw it, as the test video's come from the final model: the score has the shift
      between in-sample (training) and out-of-sample (query) features that the final SVRs meet.
-   * ``"cv"`` (the default before): grouped cross-validation, one fold per training video,
+   * ``"cv"`` (the default before; SVR TRIPLET's still, :data:`ROW_DEFAULTS`, with the old grids
+     :data:`LEGACY_CV`): grouped cross-validation, one fold per training video,
      scored by mean squared error. The features of every CV fold are in-sample (the feature
      model was trained on all those videos), so this score is biased: it chose the grid's
      lowest C for SVR POSENET and its highest for SVR TRIPLET.
@@ -75,6 +76,11 @@ class SVRConfig:
 # The default until 2026-12-17: grouped CV on 1,500 frames over a 3 x 4 grid (its SVRs keep their cache keys).
 LEGACY_CV = {"c_grid": (1.0, 10.0, 100.0), "gamma_grid": (0.125, 0.5, 2.0, 8.0), "grid_samples": 1500,
              "select": "cv"}
+
+# Per-row defaults where a row differs from SVRConfig's, key by key (an option given by the caller wins).
+# SVR TRIPLET keeps the grouped CV: pooled over the five folds the validation selection was 0.03 m worse
+# (2.63 -> 2.65 m; worse on folds 2, 4, 6), its validation-video scores flat (evaluation/results_svr_selection.md).
+ROW_DEFAULTS = {"svr-triplet": LEGACY_CV}
 
 
 def median_sq_dist(X: np.ndarray, rng: np.random.Generator, n: int = 1000) -> float:
@@ -225,6 +231,7 @@ class SVRLocalizer:
     kind = "regression"
 
     def __init__(self, provider, name: str, seed: int = 0, cache_dir=None, progress: bool = False, **cfg):
+        cfg = {**ROW_DEFAULTS.get(name, {}), **cfg}
         for key in ("c_grid", "gamma_grid"):
             if key in cfg:
                 cfg[key] = tuple(float(c) for c in cfg[key])
