@@ -87,6 +87,8 @@ def test_cache_key_names_the_selection_and_keeps_the_legacy_keys(tmp_path):
 @pytest.mark.parametrize("cfg, rule", [({"select": "test"}, "unknown SVR select"),
                                        ({"c_grid": []}, "c_grid must be"),
                                        ({"gamma_grid": [1.0, -2.0]}, "gamma_grid must be"),
+                                       ({"c_grid": [10, 1]}, "c_grid must be"),
+                                       ({"gamma_grid": [1, 1]}, "gamma_grid must be"),
                                        ({"grid_samples": 1}, "grid_samples must be")])
 def test_bad_selection_options_are_one_line_errors(cfg, rule, tmp_path):
     with pytest.raises(ValueError, match=rule) as e:

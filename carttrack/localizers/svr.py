@@ -245,8 +245,9 @@ class SVRLocalizer:
             raise ValueError(f"unknown SVR select {self.cfg.select!r}; choose from {', '.join(SELECT_METHODS)}")
         for key in ("c_grid", "gamma_grid"):
             grid = getattr(self.cfg, key)
-            if not grid or min(grid) <= 0:
-                raise ValueError(f"SVR {key} must be a non-empty list of positive numbers (got {list(grid)})")
+            if not grid or min(grid) <= 0 or list(grid) != sorted(set(grid)):
+                raise ValueError(f"SVR {key} must be a non-empty increasing list of positive numbers "
+                                 f"(got {list(grid)})")
         if int(self.cfg.grid_samples) < 2:
             raise ValueError(f"SVR grid_samples must be at least 2 (got {self.cfg.grid_samples})")
         self.models = ModelCache(cache_dir if cache_dir is not None else provider.store.cache_dir)
