@@ -15,7 +15,9 @@ svr-posenet    regression  RBF SVRs on PoseNet's internal features, K=1 + covari
 Trained localizers are fitted on the reference videos only and cache their models
 under ``cache_dir/models``. Extra keyword options go to the localizer's config (for
 ``svr-*``: keys of :class:`carttrack.localizers.svr.SVRConfig` go to the SVRs, the
-rest to the feature model). Every localizer but ``fisher`` takes ``backend``
+rest to the feature model; ``svr-triplet`` starts from :data:`carttrack.localizers.svr.ROW_DEFAULTS`,
+the grouped-CV selection, ``svr-posenet`` from ``SVRConfig``'s, the validation-video
+selection; an option given here wins either way). Every localizer but ``fisher`` takes ``backend``
 (``onnx`` or ``torch``: how the EfficientNet-Lite0 forward runs) and ``precision``
 (``float32``, or ``int8`` with ``calibration``: image paths, see
 :class:`carttrack.features.EfficientNetLite0`); ``cnn`` also takes
