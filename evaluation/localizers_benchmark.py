@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -244,7 +245,8 @@ def render(results: dict, ds: Dataset, command: str, cache_dir: Path, k: int, se
     bb = backbone_nbytes() if any(n != "fisher" for n in results) else 0
     L = ["# Localizers: leave-one-video-out on EgoCart", "",
          f"- command: `{command}`",
-         f"- machine: {machine()}; shared with other jobs, run under `nice`",
+         f"- machine: {machine()}; load average {os.getloadavg()[0]:.1f} when the report was written (the 2 cores "
+         "may be shared with other jobs: see the load)",
          f"- date: {now()}",
          f"- data: {ds.root} - labelled videos {ds.labelled_ids} "
          f"({', '.join(f'{v}: {len(ds.video(v))}' for v in ds.labelled_ids)} frames); each video localized "
