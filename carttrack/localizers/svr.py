@@ -72,6 +72,21 @@ class SVRConfig:
     select: str = "validation"  # "validation" or "cv" (see the module docstring)
     cov_method: str = DEFAULT_COV_METHOD  # calibration of the covariance (training.calibrate_cov); not a model key
 
+    def __post_init__(self):
+        for key in ("c_grid", "gamma_grid"):  # lists (TOML, JSON options) become float tuples
+            object.__setattr__(self, key, tuple(float(c) for c in getattr(self, key)))
+        if self.cov_method not in COV_METHODS:
+            raise ValueError(f"unknown cov_method {self.cov_method!r}; choose from {', '.join(COV_METHODS)}")
+        if self.select not in SELECT_METHODS:
+            raise ValueError(f"unknown SVR select {self.select!r}; choose from {', '.join(SELECT_METHODS)}")
+        for key in ("c_grid", "gamma_grid"):
+            grid = getattr(self, key)
+            if not grid or min(grid) <= 0 or list(grid) != sorted(set(grid)):
+                raise ValueError(f"SVR {key} must be a non-empty increasing list of positive numbers "
+                                 f"(got {list(grid)})")
+        if int(self.grid_samples) < 2:
+            raise ValueError(f"SVR grid_samples must be at least 2 (got {self.grid_samples})")
+
 
 # The default until 2026-12-17: grouped CV on 1,500 frames over a 3 x 4 grid (its SVRs keep their cache keys).
 LEGACY_CV = {"c_grid": (1.0, 10.0, 100.0), "gamma_grid": (0.125, 0.5, 2.0, 8.0), "grid_samples": 1500,
@@ -137,17 +152,24 @@ class _SVRSet:
         return [int(len(self.a[f"sv{j}"])) for j in range(4)]
 
 
+def _grid_sample(X: np.ndarray, Y: np.ndarray, cfg: SVRConfig, rng: np.random.Generator):
+    """The frames both selections search on: ``grid_samples`` rows of (X, Y) drawn
+    uniformly (seeded, in order), the targets' mean and std, the standardised targets and
+    the gamma unit (1 / median squared distance): ``(idx, Xs, mu, sd, Z, g0)``."""
+    n = min(cfg.grid_samples, len(X))
+    idx = np.sort(rng.choice(len(X), size=n, replace=False))
+    Xs, Ys = X[idx], Y[idx]
+    mu, sd = Ys.mean(0), Ys.std(0) + 1e-9
+    return idx, Xs, mu, sd, (Ys - mu) / sd, 1.0 / median_sq_dist(Xs, rng)
+
+
 def grid_search(X: np.ndarray, Y: np.ndarray, groups: np.ndarray, cfg: SVRConfig, rng: np.random.Generator
                 ) -> tuple[list[tuple[float, float]], dict]:
     """Best (C, gamma) per target by grouped CV on a uniform subsample."""
     from sklearn.model_selection import GridSearchCV, GroupKFold
     from sklearn.svm import SVR
-    n = min(cfg.grid_samples, len(X))
-    idx = np.sort(rng.choice(len(X), size=n, replace=False))
-    Xs, Ys, gs = X[idx], Y[idx], groups[idx]
-    mu, sd = Ys.mean(0), Ys.std(0) + 1e-9
-    Z = (Ys - mu) / sd
-    g0 = 1.0 / median_sq_dist(Xs, rng)
+    idx, Xs, mu, sd, Z, g0 = _grid_sample(X, Y, cfg, rng)
+    gs = groups[idx]
     grid = {"C": [float(c) for c in cfg.c_grid], "gamma": [float(g) * g0 for g in cfg.gamma_grid]}
     n_groups = len(np.unique(gs))
     chosen, report = [], {}
@@ -193,13 +215,11 @@ def validation_search(X: np.ndarray, Y: np.ndarray, Xval: np.ndarray, Yval: np.n
     from sklearn.svm import SVR
     if len(Xval) == 0:
         raise ValueError("validation selection needs frames in the validation video")
-    n = min(cfg.grid_samples, len(X))
-    idx = np.sort(rng.choice(len(X), size=n, replace=False))
-    Xs, Ys = np.asarray(X[idx], np.float64), Y[idx]
+    idx, Xs, mu, sd, Z, g0 = _grid_sample(X, Y, cfg, rng)
+    n = len(idx)
+    Xs = np.asarray(Xs, np.float64)
     Xv = np.asarray(Xval, np.float64)
-    mu, sd = Ys.mean(0), Ys.std(0) + 1e-9
-    Z, Zv = (Ys - mu) / sd, (np.asarray(Yval, float) - mu) / sd
-    g0 = 1.0 / median_sq_dist(Xs, rng)
+    Zv = (np.asarray(Yval, float) - mu) / sd
     cs, gs = [float(c) for c in cfg.c_grid], [float(g) for g in cfg.gamma_grid]
     mse = np.empty((len(TARGETS), len(gs), len(cs)))
     for a, g in enumerate(gs):
@@ -231,25 +251,10 @@ class SVRLocalizer:
     kind = "regression"
 
     def __init__(self, provider, name: str, seed: int = 0, cache_dir=None, progress: bool = False, **cfg):
-        cfg = {**ROW_DEFAULTS.get(name, {}), **cfg}
-        for key in ("c_grid", "gamma_grid"):
-            if key in cfg:
-                cfg[key] = tuple(float(c) for c in cfg[key])
         self.provider = provider
         self.name = name
         self.seed = int(seed)
-        self.cfg = SVRConfig(**cfg)
-        if self.cfg.cov_method not in COV_METHODS:
-            raise ValueError(f"unknown cov_method {self.cfg.cov_method!r}; choose from {', '.join(COV_METHODS)}")
-        if self.cfg.select not in SELECT_METHODS:
-            raise ValueError(f"unknown SVR select {self.cfg.select!r}; choose from {', '.join(SELECT_METHODS)}")
-        for key in ("c_grid", "gamma_grid"):
-            grid = getattr(self.cfg, key)
-            if not grid or min(grid) <= 0 or list(grid) != sorted(set(grid)):
-                raise ValueError(f"SVR {key} must be a non-empty increasing list of positive numbers "
-                                 f"(got {list(grid)})")
-        if int(self.cfg.grid_samples) < 2:
-            raise ValueError(f"SVR grid_samples must be at least 2 (got {self.cfg.grid_samples})")
+        self.cfg = SVRConfig(**{**ROW_DEFAULTS.get(name, {}), **cfg})  # checks its values
         self.models = ModelCache(cache_dir if cache_dir is not None else provider.store.cache_dir)
         self.progress = progress
         self.svr: _SVRSet | None = None
