@@ -200,6 +200,31 @@ def test_posenet_regression_outputs(videos, tmp_path, monkeypatch):
     _check_accuracy(nn.localize(videos[3]), videos[3], videos[:3])
 
 
+def test_regressors_per_frame_covariance_follows_the_1nn_disagreement(videos, tmp_path, monkeypatch):
+    """With enough validation frames (the floor lowered for 24-frame videos) PoseNet and SVR POSENET
+    give each frame its own covariance: the constant one scaled by the fitted factor of the frame's
+    disagreement with its 1-NN reference frame; ``cov_scale="constant"`` gives the constant one."""
+    from carttrack.localizers import disagreement as dis
+    from carttrack.localizers import posenet as pmod
+    from carttrack.localizers.svr import SVRLocalizer
+    from carttrack.localizers.training import xyuv_to_pose
+    monkeypatch.setattr(dis, "MIN_FRAMES", 5)
+    for make in (lambda **k: pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN, **k),
+                 lambda **k: SVRLocalizer(pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN), "svr-posenet",
+                                          seed=0, c_grid=(1.0, 10.0), gamma_grid=(0.5, 2.0), grid_samples=40, **k)):
+        loc = make().fit(videos[:3])
+        m = loc.localize(videos[3])
+        assert m.cov.shape == (len(videos[3]), 1, 3, 3) and np.all(np.linalg.eigvalsh(m.cov[:, 0]) > 0)
+        pfc = loc.per_frame_cov
+        assert pfc is not None and len(pfc.ref_feat) == sum(len(v) for v in videos[:3])
+        feats = loc.internal_features(videos[3]) if hasattr(loc, "internal_features") else loc._features(videos[3])
+        cue = pfc.cue_m(xyuv_to_pose(loc.predict(videos[3]))[0], feats)
+        assert np.allclose(m.cov[:, 0], pfc.scale.covariances(loc.cov, cue))
+        const = make(cov_scale="constant").fit(videos[:3])
+        mc = const.localize(videos[3])
+        assert const.per_frame_cov is None and np.allclose(mc.cov, loc.cov) and np.allclose(mc.pos_m, m.pos_m)
+
+
 def test_svr_on_triplet(videos, tmp_path):
     from carttrack.localizers.svr import SVRLocalizer
     from carttrack.localizers.triplet import TripletLocalizer

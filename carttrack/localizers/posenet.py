@@ -44,7 +44,10 @@ models cached before the option existed keep their keys.
 
 ``cov_method`` picks how the validation residuals (kept with the model) become the
 covariance (:func:`carttrack.localizers.training.calibrate_cov`); it names the source,
-not the model.
+not the model. ``cov_scale`` (``"nn-disagreement"``, the default, or ``"constant"``) scales
+that covariance per frame by the disagreement between the regressed position and the 1-NN
+reference frame in the internal features (:mod:`carttrack.localizers.disagreement`,
+fitted on the same validation video); it names the source too.
 
 The penultimate activations (``hidden``-D, after ReLU, L2-normalised) are the
 "internal features": :class:`PoseNetNNLocalizer` retrieves on them (1-NN POSENET)
@@ -66,6 +69,7 @@ from ..measurement import Measurements
 from .training import (COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, pick_validation,
                       regression_measurements, residuals, seed_everything, state_dict_nbytes, xyuv_to_pose)
 from ..metrics import orientation_error_deg, position_error_m
+from .disagreement import DEFAULT_COV_SCALE, DisagreementCov, check_cov_scale
 from .retrieval import RetrievalIndex, RetrievalSearch
 
 log = logging.getLogger(__name__)
@@ -291,7 +295,7 @@ class PoseNetLocalizer:
 
     def __init__(self, store: FeatureStore, name: str = "posenet", seed: int = 0, cache_dir=None,
                  progress: bool = False, val_video: int | None = None, cov_method: str = DEFAULT_COV_METHOD,
-                 **cfg):
+                 cov_scale: str = DEFAULT_COV_SCALE, **cfg):
         if "betas" in cfg:
             cfg["betas"] = tuple(float(b) for b in cfg["betas"])
         self.store = store
@@ -302,6 +306,8 @@ class PoseNetLocalizer:
         if cov_method not in COV_METHODS:
             raise ValueError(f"unknown cov_method {cov_method!r}; choose from {', '.join(COV_METHODS)}")
         self.cov_method = cov_method
+        self.cov_scale = check_cov_scale(cov_scale)
+        self.per_frame_cov: DisagreementCov | None = None
         self.models = ModelCache(cache_dir if cache_dir is not None else store.cache_dir)
         self.progress = progress
         self.net = None
@@ -340,8 +346,10 @@ class PoseNetLocalizer:
 
     @property
     def source(self) -> str:
-        """Names the model and (when not the original ``mcd``) the covariance calibration."""
+        """Names the model and (when not the original ``mcd``, constant) the covariance calibration."""
         p = self.train_params() if self.cov_method == "mcd" else {**self.train_params(), "cov": self.cov_method}
+        if self.cov_scale != "constant":
+            p = {**p, "cov_scale": self.cov_scale}
         return f"regression:posenet-{stable_hash(p)}"
 
     @property
@@ -391,7 +399,18 @@ class PoseNetLocalizer:
         if self.train_wall_s:
             self.selection["train_wall_s"] = round(self.train_wall_s, 1)
         self._split = (train_v, val_v)
+        self._reference = list(reference)
+        self.per_frame_cov = None  # fitted on the first localize (a feature provider never needs it)
         return self
+
+    def _per_frame_cov(self) -> DisagreementCov | None:
+        if self.cov_scale == "nn-disagreement" and self.per_frame_cov is None:
+            train_v, val_v = self._split
+            self.per_frame_cov = DisagreementCov.fit(
+                self.cov, val_v, self.val_residuals, self.internal_features(val_v, True),
+                train_v, [self.internal_features(v, True) for v in train_v],
+                self._reference, [self.internal_features(v) for v in self._reference])
+        return self.per_frame_cov
 
     def _train(self, reference: list[Video], train_v: list[Video], val_v: Video) -> dict:
         """Beta (and epoch count) on the validation video, then the final model on every
@@ -449,7 +468,11 @@ class PoseNetLocalizer:
         return _predict(self.net, self._inputs(video), self._chunk)
 
     def localize(self, video: Video) -> Measurements:
-        return regression_measurements(video, self.predict(video), self.cov, self.source)
+        pred = self.predict(video)
+        cov, pfc = self.cov, self._per_frame_cov()
+        if pfc is not None:
+            cov = pfc.covariances(self.cov, xyuv_to_pose(pred)[0], self.internal_features(video))
+        return regression_measurements(video, pred, cov, self.source)
 
     def localize_tc(self, video: Video, radius_m: float = 4.0) -> Measurements:
         raise ConfigError(f"the temporal constraint searches a retrieval index; {self.name} is a regressor")

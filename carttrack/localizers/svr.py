@@ -32,6 +32,11 @@ Fitting (on the fold's reference videos only):
 4. the final SVRs are fitted on the final model's features of every reference frame
    (at most ``fit_samples``, an even stride, if set).
 
+5. the covariance per frame (``cov_scale = "nn-disagreement"``, the default): the constant
+   covariance scaled by the disagreement between the regressed position and the 1-NN
+   reference frame in the same features, fitted on the validation video
+   (:mod:`carttrack.localizers.disagreement`); ``"constant"``: one covariance for every frame.
+
 The fitted SVRs are stored as arrays (support vectors, dual coefficients,
 intercept, gamma) under ``CACHE/models`` and evaluated with numpy. The cache key holds
 every option but ``cov_method``; ``select="cv"`` stays out of it, so with
@@ -51,6 +56,7 @@ from ..cache import stable_hash
 from ..data import Video
 from ..errors import ConfigError
 from ..measurement import Measurements
+from .disagreement import DEFAULT_COV_SCALE, DisagreementCov, check_cov_scale
 from .training import COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, regression_measurements, residuals, \
     xyuv_to_pose
 
@@ -71,12 +77,14 @@ class SVRConfig:
     cache_mb: float = 500.0
     select: str = "validation"  # "validation" or "cv" (see the module docstring)
     cov_method: str = DEFAULT_COV_METHOD  # calibration of the covariance (training.calibrate_cov); not a model key
+    cov_scale: str = DEFAULT_COV_SCALE    # per-frame covariance (disagreement.py) or "constant"; not a model key
 
     def __post_init__(self):
         for key in ("c_grid", "gamma_grid"):  # lists (TOML, JSON options) become float tuples
             object.__setattr__(self, key, tuple(float(c) for c in getattr(self, key)))
         if self.cov_method not in COV_METHODS:
             raise ValueError(f"unknown cov_method {self.cov_method!r}; choose from {', '.join(COV_METHODS)}")
+        check_cov_scale(self.cov_scale)
         if self.select not in SELECT_METHODS:
             raise ValueError(f"unknown SVR select {self.select!r}; choose from {', '.join(SELECT_METHODS)}")
         for key in ("c_grid", "gamma_grid"):
@@ -264,10 +272,12 @@ class SVRLocalizer:
         self.svr_cpu_s = 0.0
         self.trained = False
         self._features = None
+        self.per_frame_cov: DisagreementCov | None = None
 
     def train_params(self) -> dict:
         cfg = asdict(self.cfg)
         cfg.pop("cov_method")  # the covariance is calibrated from the stored validation residuals
+        cfg.pop("cov_scale")
         if cfg["select"] == "cv":  # the selection before the option existed: the old keys
             cfg.pop("select")
         return {"cfg": cfg, "seed": self.seed, "provider": self.provider.train_params(), "v": 1}
@@ -277,6 +287,8 @@ class SVRLocalizer:
         p = self.train_params()
         if self.cfg.cov_method != "mcd":
             p = {**p, "cov": self.cfg.cov_method}
+        if self.cfg.cov_scale != "constant":
+            p = {**p, "cov_scale": self.cfg.cov_scale}
         return f"regression:{self.name}-{stable_hash(p)}"
 
     @property
@@ -290,6 +302,8 @@ class SVRLocalizer:
                 raise ValueError(f"reference video {v.video_id} has no labels")
         val_feat, feat, train_v, val_v = self.provider.fit_split(reference)
         self._features = feat
+        self._split = (val_feat, train_v, val_v, list(reference))
+        self.per_frame_cov = None  # fitted on the first localize
         path = self.models.path("svr", self.train_params(), self.models.reference_key(reference), "npz")
         z = self.models.load_npz(path)
         if z is not None and "val_res" not in z:
@@ -340,8 +354,20 @@ class SVRLocalizer:
             raise RuntimeError("call fit() before localize()")
         return self.svr.predict(self._features(video))
 
+    def _per_frame_cov(self) -> DisagreementCov | None:
+        if self.cfg.cov_scale == "nn-disagreement" and self.per_frame_cov is None:
+            val_feat, train_v, val_v, reference = self._split
+            self.per_frame_cov = DisagreementCov.fit(
+                self.cov, val_v, self.val_residuals, val_feat(val_v), train_v, [val_feat(v) for v in train_v],
+                reference, [self._features(v) for v in reference])
+        return self.per_frame_cov
+
     def localize(self, video: Video) -> Measurements:
-        return regression_measurements(video, self.predict(video), self.cov, self.source)
+        pred = self.predict(video)
+        cov, pfc = self.cov, self._per_frame_cov()
+        if pfc is not None:
+            cov = pfc.covariances(self.cov, xyuv_to_pose(pred)[0], self._features(video))
+        return regression_measurements(video, pred, cov, self.source)
 
     def localize_tc(self, video: Video, radius_m: float = 4.0) -> Measurements:
         raise ConfigError(f"the temporal constraint searches a retrieval index; {self.name} is a regressor")

@@ -205,12 +205,14 @@ def calibrate_cov(res: np.ndarray, support_fraction: float = 0.9, seed: int = 0,
 
 
 def regression_measurements(video: Video, pred_xyuv: np.ndarray, cov: np.ndarray, source: str) -> Measurements:
-    """Measurements with K=1 and one calibrated covariance for every frame."""
+    """Measurements with K=1: ``cov`` (3, 3), one calibrated covariance for every frame,
+    or (N, 3, 3), one per frame (:mod:`carttrack.localizers.disagreement`)."""
     pos, head = xyuv_to_pose(pred_xyuv)
     n = len(video)
+    cov = np.asarray(cov, float)
+    cov = cov[:, None] if cov.shape == (n, 3, 3) else np.broadcast_to(cov, (n, 1, 3, 3)).copy()
     return Measurements(tuple(video.names), np.asarray(video.t_s, float), pos[:, None, :], head[:, None],
-                        np.ones((n, 1)), np.ones((n, 1), bool),
-                        np.broadcast_to(np.asarray(cov, float), (n, 1, 3, 3)).copy(), None, source)
+                        np.ones((n, 1)), np.ones((n, 1), bool), cov, None, source)
 
 
 def state_dict_nbytes(state: dict) -> int:
