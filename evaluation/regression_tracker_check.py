@@ -7,7 +7,7 @@
 
 Reads (or computes) the fold's measurements through the localizer benchmark's
 measurement cache (``FoldLocalizer(persist=True)``), replaces their constant covariance
-(``mcd``: as stored; ``full`` / ``decorrelated``: :func:`carttrack.localizers.training.calibrate_cov`
+(``mcd``: as stored, per frame with the localizer's default ``cov_scale``; ``full`` / ``decorrelated``: :func:`carttrack.localizers.training.calibrate_cov`
 of the **test** video's residuals, a diagnosis, not a calibration; ``oracle``: their
 sample covariance) and runs the trackers with their config defaults (no calibration
 pairs). ``pf-nomap``: the particle filter with the store-map prior off. Prints one line
@@ -106,7 +106,7 @@ def main(argv=None) -> int:
                 traj = make_tracker("pf" if tr == "pf-nomap" else tr, c).track(m)
                 p, o = frame_errors(traj, video)
                 add(f"{var}/{tr}", video.video_id, p, o)
-                sig = np.sqrt(np.diag(cov[0, 0]))
+                sig = np.median(np.sqrt(np.diagonal(cov[:, 0], axis1=1, axis2=2)), axis=0)  # per-frame: the median
                 print(f"  cov {var:>12} (sigma {sig[0]:.2f}/{sig[1]:.2f} m) {tr:>8}: {p.mean():.2f} m "
                       f"(median {np.median(p):.2f}) {o.mean():.1f} deg [{time.perf_counter() - t0:.0f} s]", flush=True)
     print(f"pooled over test videos {videos}:")
