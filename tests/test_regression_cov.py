@@ -43,6 +43,17 @@ def test_cue_scale_is_non_decreasing_and_robust_to_a_gross_error_per_bin():
     assert np.allclose(sc.pos, [1.0, 2.0, 2.0, 3.0]) and np.all(np.diff(sc.head) >= 0)
 
 
+def test_cue_scale_factors_are_bounded():
+    """Exact validation predictions (zero residuals) would scale the covariance to zero."""
+    cov = np.eye(3)
+    cue = np.repeat(np.arange(5.0), 20)
+    res = np.zeros((100, 3))
+    res[80:, 0] = 1e4  # and a hopeless last bin
+    sc = CueScale.fit(cue, res, cov, bins=5)
+    assert np.allclose(sc.pos, [dis.MIN_FACTOR] * 4 + [dis.MAX_FACTOR]) and np.allclose(sc.head, dis.MIN_FACTOR)
+    assert np.all(np.linalg.eigvalsh(sc.covariances(cov, cue)) > 0)
+
+
 def test_cue_scale_covariances_closed_form():
     cov = np.array([[0.5, 0.1, 0.01], [0.1, 0.3, 0.0], [0.01, 0.0, 0.02]])
     sc = CueScale(np.array([0.0, 2.0]), np.array([1.0, 3.0]), np.array([2.0, 2.0]))

@@ -23,7 +23,10 @@ test video; the error's RMS per quintile of it goes 1.4 -> 7.7 m and 0.8 -> 4.2 
   heavy-tailed model's business. The scales are made non-decreasing in the cue (a running
   maximum over the bins) and interpolated linearly between the bins' median cues (held
   constant beyond them).
-* **per frame**: ``cov_i = S_i cov S_i`` with ``S_i = diag(s_pos, s_pos, s_head)``.
+* **per frame**: ``cov_i = S_i cov S_i`` with ``S_i = diag(s_pos, s_pos, s_head)``, every factor
+  held in [:data:`MIN_FACTOR`, :data:`MAX_FACTOR`] (a validation video the regressor fits
+  exactly would otherwise give a zero covariance; the fitted factors of the five folds lie in
+  0.24-5.4, ``evaluation/results_regression_cov.md``).
 
 With fewer than :data:`MIN_FRAMES` validation frames the scale is 1 everywhere (logged):
 the constant covariance. ``cov_scale = "constant"`` is the covariance before this module.
@@ -43,6 +46,7 @@ COV_SCALES = ("nn-disagreement", "constant")
 DEFAULT_COV_SCALE = "nn-disagreement"
 DEFAULT_BINS = 10
 MIN_FRAMES = 50
+MIN_FACTOR, MAX_FACTOR = 0.05, 20.0  # bounds of the std factors
 CHI2_MEDIAN = {1: 0.454936423119572, 2: 2.0 * np.log(2.0)}  # medians of chi-square with 1 and 2 dof
 
 
@@ -88,8 +92,8 @@ class CueScale:
         pos = np.array([np.median(m2_pos[g]) for g in groups]) / CHI2_MEDIAN[2]
         head = np.array([np.median(m2_head[g]) for g in groups]) / CHI2_MEDIAN[1]
         keep = np.r_[True, np.diff(knots) > 0]  # equal cues (ties across bins): the first knot
-        return cls(knots[keep], np.sqrt(np.maximum.accumulate(pos))[keep],
-                   np.sqrt(np.maximum.accumulate(head))[keep])
+        return cls(knots[keep], np.clip(np.sqrt(np.maximum.accumulate(pos)), MIN_FACTOR, MAX_FACTOR)[keep],
+                   np.clip(np.sqrt(np.maximum.accumulate(head)), MIN_FACTOR, MAX_FACTOR)[keep])
 
     def factors(self, cue_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         cue_m = np.asarray(cue_m, float)
