@@ -183,6 +183,8 @@ def test_posenet_regression_outputs(videos, tmp_path, monkeypatch):
     assert loc.selection["val_video"] == videos[2].video_id
     pred = loc.predict(videos[3])
     m = loc.localize(videos[3])
+    pred2, f2 = pmod._predict_internal(loc.net, loc._inputs(videos[3]), loc._chunk)  # one pass: the same values
+    assert np.array_equal(pred2, pred) and np.array_equal(f2, loc.internal_features(videos[3]))
     _check_regression(m, videos[3])
     trained = pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN_TRAINED).fit(videos[:3])
     _check_accuracy(trained.localize(videos[3]), videos[3], videos[:3])
@@ -216,13 +218,14 @@ def test_regressors_per_frame_covariance_follows_the_1nn_disagreement(videos, tm
         m = loc.localize(videos[3])
         assert m.cov.shape == (len(videos[3]), 1, 3, 3) and np.all(np.linalg.eigvalsh(m.cov[:, 0]) > 0)
         pfc = loc.per_frame_cov
-        assert pfc is not None and len(pfc.ref_feat) == sum(len(v) for v in videos[:3])
+        assert pfc is not None and len(pfc.index) == sum(len(v) for v in videos[:3])
         feats = loc.internal_features(videos[3]) if hasattr(loc, "internal_features") else loc._features(videos[3])
-        cue = pfc.cue_m(xyuv_to_pose(loc.predict(videos[3]))[0], feats)
+        cue = dis.cue_m(xyuv_to_pose(loc.predict(videos[3]))[0], feats, pfc.index)
         assert np.allclose(m.cov[:, 0], pfc.scale.covariances(loc.cov, cue))
         const = make(cov_scale="constant").fit(videos[:3])
         mc = const.localize(videos[3])
-        assert const.per_frame_cov is None and np.allclose(mc.cov, loc.cov) and np.allclose(mc.pos_m, m.pos_m)
+        assert const.per_frame_cov is None and np.allclose(mc.cov, loc.cov)
+        assert np.array_equal(mc.pos_m, m.pos_m) and np.array_equal(mc.heading_rad, m.heading_rad)
 
 
 def test_svr_on_triplet(videos, tmp_path):

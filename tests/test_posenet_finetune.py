@@ -71,6 +71,9 @@ def test_posenet_finetune_trains_caches_and_is_deterministic(videos, tmp_path, m
     _check_regression(loc.localize(small[3]), small[3])
     f = loc.internal_features(small[3])
     assert f.shape == (len(small[3]), 16) and np.allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-5)
+    # one pass of the fine-tuned top (the same chunks) gives the prediction and the internal features, bit for bit
+    pred2, f2 = pmod._predict_internal(loc.net, loc._inputs(small[3]), loc._chunk)
+    assert np.array_equal(pred2, loc.predict(small[3])) and np.array_equal(f2, f)
     # the stage inputs are cached entries of the feature cache, one per variant
     assert {p.name.split("-")[2] for p in (tmp_path / "cache" / "features").iterdir()} >= {"b15"}
     # a second fit loads the cached model

@@ -1,13 +1,15 @@
 """The regressors' per-frame covariance from the 1-NN disagreement (carttrack.localizers.disagreement)."""
 from __future__ import annotations
 
-from types import SimpleNamespace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from carttrack.data import Video
 from carttrack.localizers import disagreement as dis
-from carttrack.localizers.disagreement import CHI2_MEDIAN, CueScale, DisagreementCov, nearest_positions
+from carttrack.localizers.disagreement import CHI2_MEDIAN, CueScale, DisagreementCov
+from carttrack.localizers.retrieval import RetrievalIndex
 
 
 def _exact_residuals(cue, s_pos, s_head, cov):
@@ -87,39 +89,44 @@ def test_check_cov_scale():
         dis.check_cov_scale("per-frame")
 
 
-def test_nearest_positions_is_the_cosine_1nn():
+def _video(vid, pos):
+    n = len(pos)
+    return Video(vid, [f"{vid}L{i:06d}.jpg" for i in range(n)], np.arange(n), [Path(f"/none/{vid}/{i}.jpg") for i in range(n)],
+                 np.asarray(pos, float), np.zeros(n))
+
+
+def test_cue_is_the_distance_to_the_1nn_reference_position():
     rng = np.random.default_rng(1)
     ref = rng.normal(size=(50, 8))
     ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     pos = rng.normal(size=(50, 2))
     q = ref[[3, 17, 42]] + 0.01 * rng.normal(size=(3, 8))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    assert np.allclose(nearest_positions(q, ref, pos, chunk=2), pos[[3, 17, 42]])
+    index = RetrievalIndex.from_videos([_video(1, pos[:20]), _video(2, pos[20:])], [ref[:20], ref[20:]])
+    pred = pos[[3, 17, 42]] + np.array([[0.0, 0.0], [3.0, 4.0], [0.0, -2.0]])
+    assert np.allclose(dis.cue_m(pred, q, index), [0.0, 5.0, 2.0])
 
 
-def test_disagreement_cov_cue_is_the_distance_to_the_1nn_reference_position():
+def test_disagreement_cov_scales_the_frames_that_disagree_with_their_1nn():
     """Validation frames whose regression sits on their 1-NN training frame get a small scale, the
-    others a large one; a query's cue is |prediction - its 1-NN reference position|."""
+    others a large one; a query's covariance follows its own cue."""
     rng = np.random.default_rng(2)
     n = 200
     feats = np.eye(n)  # every training frame its own direction
-    train = SimpleNamespace(pos_m=rng.uniform(0, 20, (n, 2)))
-    val_feat = feats.copy()  # validation frame i's 1-NN is training frame i
+    train = _video(1, rng.uniform(0, 20, (n, 2)))
     far = np.arange(n) >= n // 2
     val_pred = train.pos_m + np.where(far[:, None], 5.0, 0.01)  # the second half disagrees by 5*sqrt(2) m
     err = np.where(far, 2.0, 0.2)
     val_truth = val_pred.copy()
     val_truth[:, 0] -= err  # residual = pred - truth = err along x
-    val = SimpleNamespace(pos_m=val_truth)
-    res = np.column_stack([val_pred - val_truth, np.zeros(n)])
-    res[:, 2] = 0.01
+    res = np.column_stack([val_pred - val_truth, np.full(n, 0.01)])
     cov = np.diag([0.25, 0.25, 0.01])
-    d = DisagreementCov.fit(cov, val, res, val_feat, [train], [feats], [train], [feats], bins=2)
+    d = DisagreementCov.fit(cov, _video(2, val_truth), res, feats, [train], [feats], [train], [feats], bins=2)
     assert d.scale.pos[0] < 0.5 < 2.0 < d.scale.pos[-1]
-    q_pred = train.pos_m[:2] + np.array([[0.0, 0.0], [3.0, 4.0]])
-    assert np.allclose(d.cue_m(q_pred, feats[:2]), [0.0, 5.0])
+    q_pred = train.pos_m[:2] + np.array([[0.0, 0.0], [6.0, 8.0]])
     c = d.covariances(cov, q_pred, feats[:2])
-    assert c.shape == (2, 3, 3) and c[0, 0, 0] < c[1, 0, 0]
+    assert c.shape == (2, 3, 3)
+    assert np.allclose(c, d.scale.covariances(cov, np.array([0.0, 10.0]))) and c[0, 0, 0] < c[1, 0, 0]
 
 
 def test_regression_measurements_take_one_or_per_frame_covariances():

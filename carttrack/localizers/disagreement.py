@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..data import Video
+from .retrieval import RetrievalIndex
 
 log = logging.getLogger(__name__)
 
@@ -110,25 +111,14 @@ class CueScale:
                 "head": np.round(self.head, 3).tolist()}
 
 
-def nearest_positions(query_feat: np.ndarray, ref_feat: np.ndarray, ref_pos_m: np.ndarray,
-                      chunk: int = 1024) -> np.ndarray:
-    """(N, 2) positions of each query's most similar reference frame (dot product of
-    L2-normalised features, i.e. cosine; ties to the first)."""
-    ref = np.ascontiguousarray(ref_feat, np.float32)
-    out = np.empty((len(query_feat), 2))
-    for s in range(0, len(query_feat), chunk):
-        out[s:s + chunk] = ref_pos_m[np.argmax(np.asarray(query_feat[s:s + chunk], np.float32) @ ref.T, axis=1)]
-    return out
-
-
 class DisagreementCov:
     """The fitted per-frame covariance of one regressor: the reference frames' features
-    from the final model (for the cue of a query) and the scale fitted on the validation video."""
+    from the final model (a :class:`~carttrack.localizers.retrieval.RetrievalIndex`, for
+    the cue of a query) and the scale fitted on the validation video."""
 
-    def __init__(self, scale: CueScale, ref_feat: np.ndarray, ref_pos_m: np.ndarray):
+    def __init__(self, scale: CueScale, index: RetrievalIndex):
         self.scale = scale
-        self.ref_feat = np.ascontiguousarray(ref_feat, np.float32)
-        self.ref_pos_m = np.asarray(ref_pos_m, float)
+        self.index = index
 
     @classmethod
     def fit(cls, cov: np.ndarray, val_video: Video, val_res: np.ndarray, val_feat: np.ndarray,
@@ -139,14 +129,17 @@ class DisagreementCov:
         validation model's features of the validation and training videos; ``ref_feats``:
         the final model's features of every reference video."""
         val_pred = np.asarray(val_video.pos_m, float) + np.asarray(val_res, float)[:, :2]
-        nn = nearest_positions(val_feat, np.concatenate(train_feats), np.concatenate([v.pos_m for v in train_videos]))
-        scale = CueScale.fit(np.linalg.norm(val_pred - nn, axis=1), val_res, cov, bins)
+        cue = cue_m(val_pred, val_feat, RetrievalIndex.from_videos(train_videos, train_feats))
+        scale = CueScale.fit(cue, val_res, cov, bins)
         log.info("per-frame covariance from the 1-NN disagreement: %s", scale.describe())
-        return cls(scale, np.concatenate(ref_feats), np.concatenate([v.pos_m for v in reference]))
-
-    def cue_m(self, pred_pos_m: np.ndarray, query_feat: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(np.asarray(pred_pos_m, float) - nearest_positions(query_feat, self.ref_feat,
-                                                                                   self.ref_pos_m), axis=1)
+        return cls(scale, RetrievalIndex.from_videos(reference, ref_feats))
 
     def covariances(self, cov: np.ndarray, pred_pos_m: np.ndarray, query_feat: np.ndarray) -> np.ndarray:
-        return self.scale.covariances(cov, self.cue_m(pred_pos_m, query_feat))
+        return self.scale.covariances(cov, cue_m(pred_pos_m, query_feat, self.index))
+
+
+def cue_m(pred_pos_m: np.ndarray, query_feat: np.ndarray, index: RetrievalIndex) -> np.ndarray:
+    """(N,) distance (m) from each regressed position to the position of the query's
+    most similar reference frame of ``index`` (its 1-NN: the retrieval localizers' search)."""
+    idx, _ = index.top_k(query_feat, 1)
+    return np.linalg.norm(np.asarray(pred_pos_m, float) - index.pos_m[idx[:, 0]], axis=1)

@@ -313,9 +313,12 @@ def make_finetune_net(base_model, block: int, shape: tuple[int, int, int], reduc
             z = torch.relu(self.reduce(self._top(x))).flatten(1)
             return torch.relu(self.fc1(self.drop(z)))
 
-        def forward(self, x):
-            o = self.fc2(self.drop(self.internal(x)))
+        def from_internal(self, h):
+            o = self.fc2(self.drop(h))
             return torch.cat([self.p_mean + self.p_scale * o[:, :2], o[:, 2:]], dim=1)
+
+        def forward(self, x):
+            return self.from_internal(self.internal(x))
 
     return FineTuneNet()
 

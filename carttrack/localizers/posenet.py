@@ -156,9 +156,12 @@ def make_net(in_dim: int, cfg: PoseNetConfig, x_mean, x_std, p_mean, p_scale):
         def internal(self, x):
             return torch.relu(self.fc1((x - self.x_mean) / self.x_std))
 
-        def forward(self, x):
-            o = self.fc2(self.drop(self.internal(x)))
+        def from_internal(self, h):
+            o = self.fc2(self.drop(h))
             return torch.cat([self.p_mean + self.p_scale * o[:, :2], o[:, 2:]], dim=1)
+
+        def forward(self, x):
+            return self.from_internal(self.internal(x))
 
     return PoseHead()
 
@@ -171,13 +174,32 @@ def _predict(net, X: np.ndarray, chunk: int = 1024) -> np.ndarray:
                                for s in range(0, len(X), chunk)]) if len(X) else np.empty((0, 4), np.float32)
 
 
+def _l2n(f: np.ndarray) -> np.ndarray:
+    return (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _predict_internal(net, X: np.ndarray, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_predict` and :func:`_internal` from one pass of the network (the same values)."""
+    import torch
+    net.eval()
+    preds, feats = [], []
+    with torch.no_grad():
+        for s in range(0, len(X), chunk):
+            h = net.internal(torch.from_numpy(np.ascontiguousarray(X[s:s + chunk])).float())
+            preds.append(net.from_internal(h).numpy())
+            feats.append(h.numpy())
+    if not preds:
+        return np.empty((0, 4), np.float32), np.empty((0, 0), np.float32)
+    return np.concatenate(preds), _l2n(np.concatenate(feats))
+
+
 def _internal(net, X: np.ndarray, chunk: int = 1024) -> np.ndarray:
     import torch
     net.eval()
     with torch.no_grad():
         f = np.concatenate([net.internal(torch.from_numpy(np.ascontiguousarray(X[s:s + chunk])).float()).numpy()
                             for s in range(0, len(X), chunk)])
-    return (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    return _l2n(f)
 
 
 def _pose_loss(out, y, beta: float):
@@ -468,11 +490,14 @@ class PoseNetLocalizer:
         return _predict(self.net, self._inputs(video), self._chunk)
 
     def localize(self, video: Video) -> Measurements:
-        pred = self.predict(video)
-        cov, pfc = self.cov, self._per_frame_cov()
-        if pfc is not None:
-            cov = pfc.covariances(self.cov, xyuv_to_pose(pred)[0], self.internal_features(video))
-        return regression_measurements(video, pred, cov, self.source)
+        if self.net is None:
+            raise RuntimeError("call fit() before localize()")
+        pfc = self._per_frame_cov()
+        if pfc is None:
+            return regression_measurements(video, self.predict(video), self.cov, self.source)
+        pred, feat = _predict_internal(self.net, self._inputs(video), self._chunk)
+        return regression_measurements(video, pred, pfc.covariances(self.cov, xyuv_to_pose(pred)[0], feat),
+                                       self.source)
 
     def localize_tc(self, video: Video, radius_m: float = 4.0) -> Measurements:
         raise ConfigError(f"the temporal constraint searches a retrieval index; {self.name} is a regressor")

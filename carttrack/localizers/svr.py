@@ -363,11 +363,15 @@ class SVRLocalizer:
         return self.per_frame_cov
 
     def localize(self, video: Video) -> Measurements:
-        pred = self.predict(video)
-        cov, pfc = self.cov, self._per_frame_cov()
-        if pfc is not None:
-            cov = pfc.covariances(self.cov, xyuv_to_pose(pred)[0], self._features(video))
-        return regression_measurements(video, pred, cov, self.source)
+        if self.svr is None:
+            raise RuntimeError("call fit() before localize()")
+        pfc = self._per_frame_cov()
+        if pfc is None:
+            return regression_measurements(video, self.predict(video), self.cov, self.source)
+        feat = self._features(video)  # once, for the regression and the cue
+        pred = self.svr.predict(feat)
+        return regression_measurements(video, pred, pfc.covariances(self.cov, xyuv_to_pose(pred)[0], feat),
+                                       self.source)
 
     def localize_tc(self, video: Video, radius_m: float = 4.0) -> Measurements:
         raise ConfigError(f"the temporal constraint searches a retrieval index; {self.name} is a regressor")
