@@ -26,11 +26,11 @@ from carttrack.reports import markdown_table
 
 HERE = Path(__file__).resolve().parent
 
-PAPER_NOTE = ("The paper's column stays empty: EgoCart (ICPR 2018) Table II could not be looked up with the "
-              "search tools available to this project (only the front matter of E. Spera's PhD thesis was "
-              "reachable), and its test split differs from this leave-one-video-out protocol anyway. "
-              "`+tc`: the paper's 4 m temporal constraint (retrieval only); `+pf` / `+smoother`: carttrack's "
-              "trackers on the same top-10 candidates (regressors: one pose with its calibrated covariance).")
+PAPER_NOTE = ("The paper's column: Table II of `../shared/egocart/PAPER.md` (`carttrack.paper`), per frame on the "
+              "paper's own test split, not this leave-one-video-out protocol: set beside ours, not compared frame for "
+              "frame; the paper has no tracker rows (`n/a`). `+tc`: the paper's 4 m temporal constraint (retrieval "
+              "only); `+pf` / `+smoother`: carttrack's trackers on the same top-10 candidates (regressors: one pose "
+              "with its calibrated covariance, per frame by default: `results_regression_cov.md`).")
 
 
 def main(argv=None) -> int:
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
                                                              with_fps=True) + "\n"
         for m in ev.methods:
             st = ev.stats(m)
-            paper = PAPER_TABLE_II.get(m, "n/a (not found)")
+            paper = PAPER_TABLE_II.get(m, "n/a")
             summary.append(f"| {PAPER_NAMES.get(loc, loc) if m == loc else ''} | `{m}` | {st.pos_mean_m:.3f} | "
                            f"{st.pos_median_m:.3f} | {st.ori_mean_deg:.2f} | {st.ori_median_deg:.2f} | "
                            f"{st.frac_pos_over_2m:.2%} | {paper} |")
