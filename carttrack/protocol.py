@@ -110,6 +110,16 @@ class FoldLocalizer:
         stem = f"{self._keys.reference_key(refs)}-{self._keys.video_key(video)}"
         return {m: folder / f"{stem}-{m}.npz" for m in ("nn", "tc", "reg")} | {"info": folder / f"{stem}.json"}
 
+    def fitted(self, name: str, video: Video, refs: list[Video]):
+        """The localizer ``name`` fitted on this fold's ``refs`` (the one the fold's searches
+        used, or fitted now: trained models come from the model cache)."""
+        fold = (name, video.video_id, tuple(r.video_id for r in refs))
+        if fold != self._fold or self._fitted is None:
+            if fold != self._fold:
+                self._fold, self._results = fold, {}
+            self._fitted = self._new(name).fit(refs)
+        return self._fitted
+
     def localize(self, name: str, video: Video, refs: list[Video], how: str = "nn") -> FoldLocalization:
         return self.localize_all(name, video, refs, (how,))[how]
 
@@ -444,7 +454,12 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                     raw, cal = None, None
                     if method.tracks and calibrate_covariance and traj.cov is not None:
                         from .uncertainty import calibrate_trajectory
-                        raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir, meas)
+                        validation = None
+                        if lname in REGRESSION_NAMES and len(tctx.calibration) < 2 and hasattr(folds, "fitted"):
+                            fitted = folds.fitted(lname, video, refs)  # its one free run (a fake may have none)
+                            validation = fitted.validation_run() if hasattr(fitted, "validation_run") else None
+                        raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir, meas, validation,
+                                                              visual_odometry if odo else None)
                     pe, oe = frame_errors(traj, video)
                     mlabel = f"{label}+odom" if odo and odometry == "both" and method.tracks else label
                     r = MethodResult(method.name(mlabel), video.video_id, pe, oe, secs, traj, raw, cal)

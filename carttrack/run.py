@@ -41,7 +41,8 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     tracker); ``odometry_config``: its TOML (default: ``configs/odometry.toml``'s values).
     ``calibrate_covariance``: the tracker's covariance goes through a
     :class:`carttrack.uncertainty.CovarianceCalibration` fitted on the calibration pairs
-    (the reference videos only; see :func:`carttrack.uncertainty.calibrate_trajectory`).
+    (the reference videos only; see :func:`carttrack.uncertainty.calibrate_trajectory`),
+    or for a regressor on its validation video (:func:`carttrack.uncertainty.fit_validation_calibration`).
     ``cnn_precision``: ``"int8"`` runs localizer ``cnn``'s network quantized to int8
     (:class:`carttrack.features.EfficientNetLite0`), calibrated on
     :func:`carttrack.quantize.calibration_sample` of the reference videos' frames (images
@@ -80,5 +81,6 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     raw, cal = None, None
     if method.tracks and calibrate_covariance:
         from .uncertainty import calibrate_trajectory
-        raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir, meas)
+        validation = loc.validation_run() if hasattr(loc, "validation_run") else None  # a regressor's one free run
+        raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir, meas, validation, vo)
     return RunResult(video, meas, traj, reference, raw, cal)

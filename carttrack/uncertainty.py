@@ -44,6 +44,13 @@ nominal levels of :data:`FIT_LEVELS` (least squares over the levels; among equal
 good grid points the least inflation). Fits are kept
 in memory and, with a cache folder, on disk, keyed by everything they depend on (the
 tracker, its config file, the seed, the pairs' arrays and the package's source).
+
+A **regressor** (PoseNet, the SVRs) has no calibration pairs: each would retrain it on
+a sub-reference set. Its one free run is the **validation video**: the validation model
+(trained without it) predicted it, and its residuals are stored with the model, so its
+measurements are the labels plus those residuals. :func:`fit_validation_calibration`
+tracks that video against the training videos' poses (with its visual odometry against
+them, as a query's) and fits on that one run (floors fitted too, no disagreement bins).
 """
 from __future__ import annotations
 
@@ -331,10 +338,15 @@ class CovarianceCalibration:
         if why:
             return f"not calibrated ({why})"
         fit = self.info.get("fit_coverage", {})
+        if "validation_video" in self.info:
+            runs = (f"the validation video {self.info['validation_video']} (the validation model's measurements, "
+                    "tracked against the training videos only; its")
+        else:
+            runs = (f"{self.info.get('runs', 0)} reference runs (each tracked with a tracker calibrated on the other "
+                    "reference videos only; their")
         return (f"position {self.pos_scale_text()} + ({self.pos_floor_m:.3f} m)^2, heading x{self.heading_scale:.2f} "
                 f"+ ({np.degrees(self.heading_floor_rad):.2f} deg)^2; fitted on {self.info.get('frames', 0)} frames "
-                f"of {self.info.get('runs', 0)} reference runs (each tracked with a tracker calibrated on the other "
-                f"reference videos only; their 95 %/68 % position coverage {_pct(fit.get('pos_cover_95'))}/"
+                f"of {runs} 95 %/68 % position coverage {_pct(fit.get('pos_cover_95'))}/"
                 f"{_pct(fit.get('pos_cover_68'))} before {_pct(fit.get('raw_pos_cover_95'))}/"
                 f"{_pct(fit.get('raw_pos_cover_68'))})")
 
@@ -640,6 +652,48 @@ def fit_covariance_calibration(tracker: str, context, cache_dir: Path | None = N
     return cal
 
 
+def fit_validation_calibration(tracker: str, context, run, cache_dir: Path | None = None, odometry=None,
+                               levels=FIT_LEVELS) -> CovarianceCalibration:
+    """For a regressor, which has no calibration pairs (each would retrain it): the
+    calibration fitted on one run, its validation video tracked from the validation
+    model's measurements against the training videos' poses, as a query is against the
+    reference set. ``run`` = ``(measurements, validation video, training videos)``
+    (``validation_run()`` of :mod:`carttrack.localizers.posenet` / ``svr``);
+    ``odometry``: a :class:`carttrack.geometry.odometry.VisualOdometry` to give the run its
+    visual odometry against the training videos (as the query's). One run: the floors are
+    fitted with the scales (:func:`fit_from_errors`). Cached like
+    :func:`fit_covariance_calibration`, by the run's inputs."""
+    from .trackers import make_tracker
+    meas, video, train = run
+    if not video.labelled or not train:
+        return CovarianceCalibration(info={"reason": "no labelled validation video"})
+    if odometry is not None:
+        meas = replace(meas, odometry=odometry.estimate(video, train))
+    sub = replace(context, ref_pos_m=np.concatenate([v.pos_m for v in train]),
+                  ref_heading_rad=np.concatenate([v.heading_rad for v in train]), calibration=[])
+    key = _context_key(tracker, replace(context, calibration=[(meas, video)]), levels)
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    path = Path(cache_dir) / "covariance" / f"{tracker}-validation-{key}.json" if cache_dir is not None else None
+    cal = _read(path) if path is not None else None
+    if cal is None:
+        traj = make_tracker(tracker, sub).track(meas)
+        if traj.cov is None:
+            cal = CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
+        else:
+            cal = fit_from_runs([(traj, video, meas)], levels)
+        cal = replace(cal, info={**cal.info, "tracker": tracker, "validation_video": int(video.video_id)})
+        if path is not None:
+            from .cache import atomic_write_text
+            atomic_write_text(path, json.dumps({"params": cal.params(), "info": cal.info}, default=float, indent=1))
+    log.info("covariance calibration of %s on the validation video %s: %s", tracker, video.video_id, cal.summary())
+    _CACHE[key] = cal
+    if len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return cal
+
+
 def _read(path: Path) -> CovarianceCalibration | None:
     if not path.is_file():
         return None
@@ -653,14 +707,20 @@ def _read(path: Path) -> CovarianceCalibration | None:
         return None
 
 
-def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Path | None = None, meas=None):
+def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Path | None = None, meas=None,
+                         validation=None, odometry=None):
     """``(raw, calibrated, calibration)`` of a tracker's output in the store of
     ``context``: ``raw`` is None (and ``calibrated`` is ``traj``) when there was nothing
     to calibrate (no covariance, no calibration pairs: ``calibration.info["reason"]``).
-    ``meas``: the measurements ``traj`` was tracked from (for a calibration by disagreement)."""
+    ``meas``: the measurements ``traj`` was tracked from (for a calibration by disagreement).
+    ``validation``: a regressor's ``validation_run()``, used when the context has no
+    calibration pairs (:func:`fit_validation_calibration`, with ``odometry``)."""
     if traj.cov is None:
         return None, traj, CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
-    cal = fit_covariance_calibration(tracker, context, cache_dir)
+    if validation is not None and (context is None or len(context.calibration) < 2):
+        cal = fit_validation_calibration(tracker, context, validation, cache_dir, odometry)
+    else:
+        cal = fit_covariance_calibration(tracker, context, cache_dir)
     if cal.info.get("reason"):
         return None, traj, cal
     return traj, cal.apply(traj, meas), cal

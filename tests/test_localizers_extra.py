@@ -209,6 +209,7 @@ def test_regressors_per_frame_covariance_follows_the_1nn_disagreement(videos, tm
     from carttrack.localizers import disagreement as dis
     from carttrack.localizers import posenet as pmod
     from carttrack.localizers.svr import SVRLocalizer
+    from carttrack.angles import angle_diff_rad
     from carttrack.localizers.training import xyuv_to_pose
     monkeypatch.setattr(dis, "MIN_FRAMES", 5)
     for make in (lambda **k: pmod.PoseNetLocalizer(_store(tmp_path), seed=0, **PN, **k),
@@ -222,9 +223,16 @@ def test_regressors_per_frame_covariance_follows_the_1nn_disagreement(videos, tm
         feats = loc.internal_features(videos[3]) if hasattr(loc, "internal_features") else loc._features(videos[3])
         cue = dis.cue_m(xyuv_to_pose(loc.predict(videos[3]))[0], feats, pfc.index)
         assert np.allclose(m.cov[:, 0], pfc.scale.covariances(loc.cov, cue))
+        # the validation run: the validation video as its validation model saw it, against the training videos
+        vm, vv, tv = loc.validation_run()
+        assert vv.video_id == videos[2].video_id and [v.video_id for v in tv] == [v.video_id for v in videos[:2]]
+        assert np.allclose(vm.pos_m[:, 0], vv.pos_m + loc.val_residuals[:, :2])
+        assert np.allclose(angle_diff_rad(vm.heading_rad[:, 0], vv.heading_rad), loc.val_residuals[:, 2])
+        assert np.allclose(vm.cov[:, 0], pfc.validation_covariances(loc.cov))
         const = make(cov_scale="constant").fit(videos[:3])
         mc = const.localize(videos[3])
         assert const.per_frame_cov is None and np.allclose(mc.cov, loc.cov)
+        assert np.allclose(const.validation_run()[0].cov[:, 0], loc.cov)
         assert np.array_equal(mc.pos_m, m.pos_m) and np.array_equal(mc.heading_rad, m.heading_rad)
 
 

@@ -297,6 +297,40 @@ def test_evaluate_fits_on_the_reference_videos_not_the_query(tiny_dataset, monke
     assert not off.calibrated_covariance("cnn+ukf")
 
 
+def test_evaluate_calibrates_a_regressor_on_its_validation_run(tiny_dataset, monkeypatch, fake_store):
+    """A regressor (no calibration pairs): its output covariance is fitted on the fold's fitted localizer's
+    validation run, never on the query."""
+    import carttrack.uncertainty as UU
+    P = fake_store
+    monkeypatch.setattr(P, "store_context", lambda lname, refs, *a, **k: StoreContext(
+        np.concatenate([r.pos_m for r in refs]), np.concatenate([r.heading_rad for r in refs]), [], None, 0))
+    seen = []
+
+    class FakeRegressor:
+        def __init__(self, refs):
+            self.refs = refs
+
+        def validation_run(self):
+            val = self.refs[-1]
+            return FakeLocalization().localize_all("posenet", val, [], ("nn",))["nn"].measurements, val, self.refs[:-1]
+
+    class Folds(FakeLocalization):
+        def fitted(self, lname, video, refs):
+            return FakeRegressor(refs)
+
+    def fake_val_fit(tracker, ctx, run, cache_dir=None, odometry=None, levels=UU.FIT_LEVELS):
+        seen.append((tracker, run[1].video_id, [v.video_id for v in run[2]]))
+        return UU.CovarianceCalibration(4.0, 0.0, 1.0, 0.0, info={"frames": 1, "validation_video": run[1].video_id})
+
+    monkeypatch.setattr(UU, "fit_validation_calibration", fake_val_fit)
+    monkeypatch.setattr(UU, "fit_covariance_calibration", lambda *a, **k: pytest.fail("no calibration pairs"))
+    ds = load_dataset(tiny_dataset)
+    ev = P.evaluate_lovo(ds, ["posenet"], ["smoother"], fold_localizer=Folds(), verify=False, odometry=False)
+    assert seen == [("smoother", 2, [1]), ("smoother", 2, [0]), ("smoother", 1, [0])]
+    r = ev.get("posenet+smoother", 0)
+    assert r.trajectory.cov[:, 0, 0] == pytest.approx(4.0 * r.raw_trajectory.cov[:, 0, 0])
+
+
 def test_reports_have_the_coverage_table_and_the_reliability_plot(tiny_dataset, fake_store, tmp_path):
     from carttrack.reports import coverage_csv_text, coverage_markdown, write_reports
     P = fake_store
@@ -436,3 +470,29 @@ def test_binned_calibration_checks_its_bins_and_reads_back_from_the_disk(tmp_pat
     p.write_text(json.dumps({"params": cal.params(), "info": {}}))
     assert U._read(p) == cal
     assert U._read(p).params() == cal.params()
+
+
+def test_validation_calibration_tracks_the_validation_video_against_the_training_videos(fake_tracker, tmp_path):
+    """A regressor's one free run: its validation video, tracked in a context whose map holds the training
+    videos only and no calibration pairs; fitted like a reference run (errors 2x the stated std), cached."""
+    rng = np.random.default_rng(6)
+    (val_meas, val), (_, t1), (_, t2) = _pair(rng, 4), _pair(rng, 0), _pair(rng, 1)
+    ctx = StoreContext(np.zeros((0, 2)), np.zeros(0), [], None, 0)
+    cal = U.fit_validation_calibration("smoother", ctx, (val_meas, val, [t1, t2]), tmp_path)
+    (tracked, calib, n_map), = fake_tracker
+    assert tracked == "fake4" and calib == [] and n_map == 800  # the training videos' poses only
+    stated = _cov3(0.04 * np.eye(2)[None], np.full(1, 0.02 ** 2))
+    assert cal.apply_cov(stated)[0, 0, 0] == pytest.approx(4 * 0.04, rel=0.25)
+    assert cal.info["validation_video"] == 4 and "the validation video 4" in cal.summary()
+    U._CACHE.clear()
+    again = U.fit_validation_calibration("smoother", ctx, (val_meas, val, [t1, t2]), tmp_path)  # from the disk
+    assert len(fake_tracker) == 1 and again.params() == cal.params()
+    assert len(list((tmp_path / "covariance").glob("smoother-validation-*.json"))) == 1
+    # calibrate_trajectory takes it only where the context has no calibration pairs
+    traj = _FakeTracker(ctx).track(val_meas)
+    raw, out, used = U.calibrate_trajectory("smoother", ctx, traj, tmp_path, val_meas, (val_meas, val, [t1, t2]))
+    assert raw is traj and used.params() == cal.params() and out.cov[0, 0, 0] > traj.cov[0, 0, 0]
+    unlabelled = _Video(4, val.pos_m, val.heading_rad)
+    unlabelled.labelled = False
+    assert "no labelled" in U.fit_validation_calibration("smoother", ctx, (val_meas, unlabelled, [t1]),
+                                                         tmp_path).info["reason"]

@@ -116,9 +116,10 @@ class DisagreementCov:
     from the final model (a :class:`~carttrack.localizers.retrieval.RetrievalIndex`, for
     the cue of a query) and the scale fitted on the validation video."""
 
-    def __init__(self, scale: CueScale, index: RetrievalIndex):
+    def __init__(self, scale: CueScale, index: RetrievalIndex, val_cue_m: np.ndarray | None = None):
         self.scale = scale
         self.index = index
+        self.val_cue_m = val_cue_m  # the validation frames' cue (their covariances: :meth:`validation_covariances`)
 
     @classmethod
     def fit(cls, cov: np.ndarray, val_video: Video, val_res: np.ndarray, val_feat: np.ndarray,
@@ -132,7 +133,11 @@ class DisagreementCov:
         cue = cue_m(val_pred, val_feat, RetrievalIndex.from_videos(train_videos, train_feats))
         scale = CueScale.fit(cue, val_res, cov, bins)
         log.info("per-frame covariance from the 1-NN disagreement: %s", scale.describe())
-        return cls(scale, RetrievalIndex.from_videos(reference, ref_feats))
+        return cls(scale, RetrievalIndex.from_videos(reference, ref_feats), cue)
+
+    def validation_covariances(self, cov: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) per-frame covariances of the validation frames the scale was fitted on."""
+        return self.scale.covariances(cov, self.val_cue_m)
 
     def covariances(self, cov: np.ndarray, pred_pos_m: np.ndarray, query_feat: np.ndarray) -> np.ndarray:
         return self.scale.covariances(cov, cue_m(pred_pos_m, query_feat, self.index))

@@ -67,7 +67,8 @@ from ..errors import ConfigError
 from ..features import FeatureStore
 from ..measurement import Measurements
 from .training import (COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, pick_validation,
-                      regression_measurements, residuals, seed_everything, state_dict_nbytes, xyuv_to_pose)
+                      regression_measurements, residuals, seed_everything, state_dict_nbytes, validation_measurements,
+                      xyuv_to_pose)
 from ..metrics import orientation_error_deg, position_error_m
 from .disagreement import DEFAULT_COV_SCALE, DisagreementCov, check_cov_scale
 from .retrieval import RetrievalIndex, RetrievalSearch
@@ -424,6 +425,16 @@ class PoseNetLocalizer:
         self._reference = list(reference)
         self.per_frame_cov = None  # fitted on the first localize (a feature provider never needs it)
         return self
+
+    def validation_run(self) -> tuple[Measurements, Video, list[Video]]:
+        """(the validation model's measurements of the validation video, that video, the
+        training videos): a run against references that exclude it, as a query's is."""
+        if self.net is None:
+            raise RuntimeError("call fit() first")
+        train_v, val_v = self._split
+        pfc = self._per_frame_cov()
+        cov = self.cov if pfc is None else pfc.validation_covariances(self.cov)
+        return validation_measurements(val_v, self.val_residuals, cov, self.source), val_v, list(train_v)
 
     def _per_frame_cov(self) -> DisagreementCov | None:
         if self.cov_scale == "nn-disagreement" and self.per_frame_cov is None:

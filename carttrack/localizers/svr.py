@@ -58,7 +58,7 @@ from ..errors import ConfigError
 from ..measurement import Measurements
 from .disagreement import DEFAULT_COV_SCALE, DisagreementCov, check_cov_scale
 from .training import COV_METHODS, DEFAULT_COV_METHOD, ModelCache, calibrate_cov, labels_xyuv, regression_measurements, residuals, \
-    xyuv_to_pose
+    validation_measurements, xyuv_to_pose
 
 log = logging.getLogger(__name__)
 
@@ -353,6 +353,16 @@ class SVRLocalizer:
         if self.svr is None:
             raise RuntimeError("call fit() before localize()")
         return self.svr.predict(self._features(video))
+
+    def validation_run(self) -> tuple[Measurements, Video, list[Video]]:
+        """(the validation SVRs' measurements of the validation video, that video, the
+        training videos): a run against references that exclude it, as a query's is."""
+        if self.svr is None:
+            raise RuntimeError("call fit() first")
+        _, train_v, val_v, _ = self._split
+        pfc = self._per_frame_cov()
+        cov = self.cov if pfc is None else pfc.validation_covariances(self.cov)
+        return validation_measurements(val_v, self.val_residuals, cov, self.source), val_v, list(train_v)
 
     def _per_frame_cov(self) -> DisagreementCov | None:
         if self.cfg.cov_scale == "nn-disagreement" and self.per_frame_cov is None:

@@ -215,6 +215,18 @@ def regression_measurements(video: Video, pred_xyuv: np.ndarray, cov: np.ndarray
                         np.ones((n, 1)), np.ones((n, 1), bool), cov, None, source)
 
 
+def validation_measurements(val_video: Video, val_res: np.ndarray, cov: np.ndarray, source: str) -> Measurements:
+    """The validation model's measurements of the validation video (K = 1): its
+    predictions are the labels plus the stored residuals ``val_res`` (N, 3); ``cov``
+    (3, 3) or (N, 3, 3) as in :func:`regression_measurements`. What a tracker's output
+    covariance is calibrated on for a regressor (:func:`carttrack.uncertainty.fit_validation_calibration`)."""
+    res = np.asarray(val_res, float)
+    pos = np.asarray(val_video.pos_m, float) + res[:, :2]
+    head = np.asarray(val_video.heading_rad, float) + res[:, 2]  # (u, v) below: wrapped by xyuv_to_pose
+    return regression_measurements(val_video, np.column_stack([pos, np.cos(head), np.sin(head)]), cov,
+                                   f"{source}/validation-{val_video.video_id}")
+
+
 def state_dict_nbytes(state: dict) -> int:
     return int(sum(v.numel() * v.element_size() for v in state.values() if hasattr(v, "numel")))
 
