@@ -629,24 +629,34 @@ def fit_covariance_calibration(tracker: str, context, cache_dir: Path | None = N
     without covariance). Cached in memory and under ``cache_dir/covariance/`` by its inputs."""
     if context is None or len(context.calibration) < 2:
         return CovarianceCalibration(info={"reason": "fewer than two calibration pairs (reference videos)"})
-    key = _context_key(tracker, context, levels)
-    if key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key]
-    path = Path(cache_dir) / "covariance" / f"{tracker}-{key}.json" if cache_dir is not None else None
-    cal = _read(path) if path is not None else None
-    if cal is None:
+
+    def fit():
         runs = reference_runs(tracker, context)
         if not runs:
-            cal = CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance on the reference runs"})
-        else:
-            cal = fit_from_runs(runs, levels)
-        cal = replace(cal, info={**cal.info, "tracker": tracker, "pairs": len(context.calibration)})
+            return CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance on the reference runs"})
+        return fit_from_runs(runs, levels)
+
+    return _cached(_context_key(tracker, context, levels), cache_dir, f"{tracker}-", fit,
+                   {"tracker": tracker, "pairs": len(context.calibration)}, f"covariance calibration of {tracker}")
+
+
+def _cached(key: str, cache_dir: Path | None, prefix: str, fit, info: dict, what: str) -> CovarianceCalibration:
+    """The fit of ``key``: from memory, else from ``cache_dir/covariance/<prefix><key>.json``,
+    else ``fit()`` with ``info`` added (then written there atomically)."""
+    name = f"{prefix}{key}"
+    if name in _CACHE:
+        _CACHE.move_to_end(name)
+        return _CACHE[name]
+    path = Path(cache_dir) / "covariance" / f"{name}.json" if cache_dir is not None else None
+    cal = _read(path) if path is not None else None
+    if cal is None:
+        cal = fit()
+        cal = replace(cal, info={**cal.info, **info})
         if path is not None:
             from .cache import atomic_write_text
             atomic_write_text(path, json.dumps({"params": cal.params(), "info": cal.info}, default=float, indent=1))
-    log.info("covariance calibration of %s: %s", tracker, cal.summary())
-    _CACHE[key] = cal
+    log.info("%s: %s", what, cal.summary())
+    _CACHE[name] = cal
     if len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
     return cal
@@ -671,27 +681,16 @@ def fit_validation_calibration(tracker: str, context, run, cache_dir: Path | Non
         meas = replace(meas, odometry=odometry.estimate(video, train))
     sub = replace(context, ref_pos_m=np.concatenate([v.pos_m for v in train]),
                   ref_heading_rad=np.concatenate([v.heading_rad for v in train]), calibration=[])
-    key = _context_key(tracker, replace(context, calibration=[(meas, video)]), levels)
-    if key in _CACHE:
-        _CACHE.move_to_end(key)
-        return _CACHE[key]
-    path = Path(cache_dir) / "covariance" / f"{tracker}-validation-{key}.json" if cache_dir is not None else None
-    cal = _read(path) if path is not None else None
-    if cal is None:
+
+    def fit():
         traj = make_tracker(tracker, sub).track(meas)
         if traj.cov is None:
-            cal = CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
-        else:
-            cal = fit_from_runs([(traj, video, meas)], levels)
-        cal = replace(cal, info={**cal.info, "tracker": tracker, "validation_video": int(video.video_id)})
-        if path is not None:
-            from .cache import atomic_write_text
-            atomic_write_text(path, json.dumps({"params": cal.params(), "info": cal.info}, default=float, indent=1))
-    log.info("covariance calibration of %s on the validation video %s: %s", tracker, video.video_id, cal.summary())
-    _CACHE[key] = cal
-    if len(_CACHE) > _CACHE_SIZE:
-        _CACHE.popitem(last=False)
-    return cal
+            return CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
+        return fit_from_runs([(traj, video, meas)], levels)
+
+    return _cached(_context_key(tracker, replace(context, calibration=[(meas, video)]), levels), cache_dir,
+                   f"{tracker}-validation-", fit, {"tracker": tracker, "validation_video": int(video.video_id)},
+                   f"covariance calibration of {tracker} on the validation video {video.video_id}")
 
 
 def _read(path: Path) -> CovarianceCalibration | None:
