@@ -14,6 +14,7 @@ import json
 import logging
 import time
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -348,6 +349,12 @@ def odometry_modes(odometry) -> tuple[bool, ...]:
     return (odometry is None or bool(odometry),)
 
 
+def _validation_run(folds, name: str, video: Video, refs: list[Video]):
+    """The validation run of the fold's fitted localizer ``name`` (None if it has none)."""
+    fitted = folds.fitted(name, video, refs)
+    return fitted.validation_run() if hasattr(fitted, "validation_run") else None
+
+
 def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc"), k: int = 10,
                   cache_dir: Path | None = None, seed: int = 0, videos: list[int] | None = None,
                   config_dir: Path | None = None, progress: bool = False, calibrate: bool | None = None,
@@ -454,10 +461,9 @@ def evaluate_lovo(dataset: Dataset, localizers=("cnn",), trackers=("none", "tc")
                     raw, cal = None, None
                     if method.tracks and calibrate_covariance and traj.cov is not None:
                         from .uncertainty import calibrate_trajectory
-                        validation = None
-                        if lname in REGRESSION_NAMES and len(tctx.calibration) < 2 and hasattr(folds, "fitted"):
-                            fitted = folds.fitted(lname, video, refs)  # its one free run (a fake may have none)
-                            validation = fitted.validation_run() if hasattr(fitted, "validation_run") else None
+                        validation = None  # a regressor's one free run, made only if calibrate_trajectory asks
+                        if lname in REGRESSION_NAMES and hasattr(folds, "fitted"):  # (a fake fold may have none)
+                            validation = partial(_validation_run, folds, lname, video, refs)
                         raw, traj, cal = calibrate_trajectory(method.tracker, tctx, traj, cache_dir, meas, validation,
                                                               visual_odometry if odo else None)
                     pe, oe = frame_errors(traj, video)

@@ -81,6 +81,6 @@ def run_video(dataset: Dataset, video_id: int, localizer: str = "cnn", tracker: 
     raw, cal = None, None
     if method.tracks and calibrate_covariance:
         from .uncertainty import calibrate_trajectory
-        validation = loc.validation_run() if hasattr(loc, "validation_run") else None  # a regressor's one free run
+        validation = getattr(loc, "validation_run", None)  # a regressor's one free run, made only if asked
         raw, traj, cal = calibrate_trajectory(method.tracker, ctx, traj, cache_dir, meas, validation, vo)
     return RunResult(video, meas, traj, reference, raw, cal)

@@ -712,12 +712,14 @@ def calibrate_trajectory(tracker: str, context, traj: Trajectory, cache_dir: Pat
     ``context``: ``raw`` is None (and ``calibrated`` is ``traj``) when there was nothing
     to calibrate (no covariance, no calibration pairs: ``calibration.info["reason"]``).
     ``meas``: the measurements ``traj`` was tracked from (for a calibration by disagreement).
-    ``validation``: a regressor's ``validation_run()``, used when the context has no
-    calibration pairs (:func:`fit_validation_calibration`, with ``odometry``)."""
+    ``validation``: a regressor's ``validation_run`` (a function giving the run, or None),
+    called only when the context has no calibration pairs (:func:`fit_validation_calibration`,
+    with ``odometry``): this is the one place that picks between the two fits."""
     if traj.cov is None:
         return None, traj, CovarianceCalibration(info={"reason": f"tracker {tracker} gives no covariance"})
-    if validation is not None and (context is None or len(context.calibration) < 2):
-        cal = fit_validation_calibration(tracker, context, validation, cache_dir, odometry)
+    run = validation() if validation is not None and (context is None or len(context.calibration) < 2) else None
+    if run is not None:
+        cal = fit_validation_calibration(tracker, context, run, cache_dir, odometry)
     else:
         cal = fit_covariance_calibration(tracker, context, cache_dir)
     if cal.info.get("reason"):

@@ -490,8 +490,14 @@ def test_validation_calibration_tracks_the_validation_video_against_the_training
     assert len(list((tmp_path / "covariance").glob("smoother-validation-*.json"))) == 1
     # calibrate_trajectory takes it only where the context has no calibration pairs
     traj = _FakeTracker(ctx).track(val_meas)
-    raw, out, used = U.calibrate_trajectory("smoother", ctx, traj, tmp_path, val_meas, (val_meas, val, [t1, t2]))
+    raw, out, used = U.calibrate_trajectory("smoother", ctx, traj, tmp_path, val_meas,
+                                            lambda: (val_meas, val, [t1, t2]))
     assert raw is traj and used.params() == cal.params() and out.cov[0, 0, 0] > traj.cov[0, 0, 0]
+    # with calibration pairs the pairs' fit is used and the validation run is never made
+    pairs = StoreContext(np.zeros((0, 2)), np.zeros(0), [_pair(rng, 7), _pair(rng, 8)], None, 0)
+    _, _, by_pairs = U.calibrate_trajectory("smoother", pairs, traj, tmp_path, val_meas,
+                                            lambda: pytest.fail("validation run made"))
+    assert by_pairs.info["pairs"] == 2 and "validation_video" not in by_pairs.info
     unlabelled = _Video(4, val.pos_m, val.heading_rad)
     unlabelled.labelled = False
     assert "no labelled" in U.fit_validation_calibration("smoother", ctx, (val_meas, unlabelled, [t1]),
