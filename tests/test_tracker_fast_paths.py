@@ -262,3 +262,94 @@ def test_tracker_speed_odometry_follows_the_speed_sequence(monkeypatch):
         ts.speed_odometry(ds, None, dataclasses.replace(meas, names=meas.names[:4], t_s=meas.t_s[:4],
                                                         pos_m=meas.pos_m[:4], heading_rad=meas.heading_rad[:4],
                                                         score=meas.score[:4], valid=meas.valid[:4]))
+
+
+def _cov_measurements(n: int = 80, k: int = 5, seed: int = 11):
+    """Top-k candidates each with its own covariance (as verification's refined poses have),
+    a few candidates invalid (NaN pose and covariance)."""
+    from carttrack.measurement import Measurements
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0, 20, (n, k, 2))
+    head = rng.uniform(-np.pi, np.pi, (n, k))
+    a = rng.normal(0, 0.3, (n, k, 3, 3))
+    cov = a @ np.swapaxes(a, -1, -2) + np.diag([0.01, 0.01, 0.001])
+    valid = rng.random((n, k)) > 0.15
+    valid[:, 0] = True
+    pos[~valid], head[~valid], cov[~valid] = np.nan, np.nan, np.nan
+    score = np.sort(rng.uniform(0.8, 0.95, (n, k)), axis=1)[:, ::-1]
+    return Measurements(tuple(f"f{i}" for i in range(n)), np.arange(n) / 3.0, pos, head, score, valid, cov, None,
+                        "sim")
+
+
+def _fusion_loop(fac, est, rp, min_resp):
+    """The per-frame loop that ``_Factors.cov_fusion`` replaced (main at 93f12dd), as arrays."""
+    from carttrack.trackers.factor_graph import _rot3
+    t, p = fac.terms, fac.terms.power
+    idx, poses, covs = [], [], []
+    for i in np.nonzero(rp.sum(1) >= min_resp)[0]:
+        ks = np.nonzero(rp[i] > 1e-6)[0]
+        c = np.column_stack([t.pos_m[i, ks], est[i, 2] + wrap_rad(t.heading_rad[i, ks] - est[i, 2])])
+        lam = rp[i, ks, None, None] * t.inv_cov[i, ks] * p[i]
+        info = lam.sum(0)
+        mean = np.linalg.solve(info, np.einsum("kij,kj->i", lam, c))
+        r = _rot3(float(mean[2]))
+        cov = r.T @ np.linalg.inv(info) @ r
+        idx.append(int(i))
+        poses.append([mean[0], mean[1], wrap_rad(mean[2])])
+        covs.append(0.5 * (cov + cov.T))
+    return np.array(idx, int), np.array(poses, float).reshape(-1, 3), np.array(covs).reshape(-1, 3, 3)
+
+
+def test_cov_fusion_equals_the_per_frame_loop():
+    """The EM factors of candidates with their own covariances, every frame at once, are the
+    per-frame loop's (to float rounding; bit for bit on the real data, see
+    results_tracker_speed.md): unused candidates (responsibility <= 1e-6, NaN padding) add
+    nothing, frames under ``min_resp`` get no factor."""
+    from carttrack.config import load_config
+    from carttrack.trackers.factor_graph import _Factors
+    meas = _cov_measurements()
+    terms = MeasurementModel().prepare(meas)
+    assert not terms.isotropic
+    cfg = load_config("smoother")
+    fac = _Factors(cfg, terms, meas.t_s)
+    rng = np.random.default_rng(12)
+    n, k = terms.valid.shape
+    est = np.column_stack([terms.pos_m[:, 0] + rng.normal(0, 0.5, (n, 2)), rng.uniform(-np.pi, np.pi, n)])
+    rp = rng.random((n, k)) * terms.valid
+    rp[rng.random((n, k)) < 0.2] = 1e-7             # below the candidate cut
+    rp[:7] *= 1e-3                                    # frames below min_resp
+    rp[7] = 0.0
+    rp[8, 1:] = 0.0                                   # one candidate only
+    idx, pose, cov = fac.cov_fusion(est, rp, 0.02)
+    ref = _fusion_loop(fac, est, rp, 0.02)
+    assert np.array_equal(idx, ref[0]) and 0 < len(idx) < n and not set(range(8)) & set(idx.tolist()) - {8}
+    np.testing.assert_allclose(pose, ref[1], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(cov, ref[2], rtol=1e-11, atol=1e-14)
+    assert np.all(np.isfinite(pose)) and np.all(np.isfinite(cov))
+    rf, ru, _ = terms.responsibilities(est[:, :2], est[:, 2])  # em_unaries' own responsibilities
+    idx2, pose2, _ = fac.cov_fusion(est, rf + ru, 0.02)
+    out = fac.em_unaries(est, 0.02)  # the factors carry those poses
+    assert sorted(out) == idx2.tolist() and len(idx2) > 0
+    for j in (0, len(idx2) - 1):
+        f = out[int(idx2[j])].prior()
+        np.testing.assert_allclose([f.x(), f.y(), f.theta()], pose2[j], atol=1e-12)
+    empty = fac.cov_fusion(est, np.zeros((n, k)), 0.02)
+    assert empty[0].shape == (0,) and empty[1].shape == (0, 3) and empty[2].shape == (0, 3, 3)
+
+
+def test_cov_likelihood_equals_the_einsum_quadratic_form():
+    """The particle filter's likelihood with per-candidate covariances sums the quadratic form's
+    nine terms itself; the values are einsum's (bit for bit where einsum sums a-major, as here)."""
+    terms = MeasurementModel().prepare(_cov_measurements())
+    rng = np.random.default_rng(13)
+    for i in (0, 31, 79):
+        xy = np.nan_to_num(terms.pos_m[i, 0]) + rng.normal(0, 2.0, (300, 2))
+        h = rng.uniform(-np.pi, np.pi, 300)
+        got = terms._cov_comp(i, xy, h)
+        r = np.stack([xy[:, 0, None] - terms.pos_m[i, None, :, 0], xy[:, 1, None] - terms.pos_m[i, None, :, 1],
+                      wrap_rad(h[:, None] - terms.heading_rad[i, None, :])], axis=-1)
+        q = np.einsum("pki,kij,pkj->pk", r, terms.inv_cov[i], r)
+        ref = terms.logw[i] + terms.log_norm[i] - 0.5 * q
+        ok = np.isfinite(ref)
+        assert np.array_equal(ok, np.isfinite(got))
+        np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-13, atol=1e-10)

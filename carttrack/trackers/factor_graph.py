@@ -316,18 +316,57 @@ class _Factors:
                     nm = robust(kernel, nm)
                 out[i] = prior(i, pose2(*pose[j]), nm)
             return out
-        for i in np.nonzero(rp.sum(1) >= min_resp)[0]:
-            ks = np.nonzero(rp[i] > 1e-6)[0]
-            c = np.column_stack([t.pos_m[i, ks], est[i, 2] + wrap_rad(t.heading_rad[i, ks] - est[i, 2])])
-            lam = rp[i, ks, None, None] * t.inv_cov[i, ks] * p[i]
-            info = lam.sum(0)
-            mean = np.linalg.solve(info, np.einsum("kij,kj->i", lam, c))
-            r = _rot3(float(mean[2]))
-            cov = r.T @ np.linalg.inv(info) @ r
-            nm = _robust(self.cfg, gtsam.noiseModel.Gaussian.Covariance(0.5 * (cov + cov.T)))
-            out[int(i)] = gtsam.PriorFactorPose2(int(i), gtsam.Pose2(float(mean[0]), float(mean[1]),
-                                                                     float(wrap_rad(mean[2]))), nm)
+        return self._em_unaries_cov(est, rp, min_resp)
+
+    def _em_unaries_cov(self, est: np.ndarray, rp: np.ndarray, min_resp: float) -> dict:
+        """:meth:`em_unaries` where each candidate has its own covariance: the factors of
+        :meth:`cov_fusion`, under the robust kernel; only the gtsam objects are made per frame."""
+        idx, pose, cov = self.cov_fusion(est, rp, min_resp)
+        kind = self.cfg.smoother.robust
+        kernel = None if kind == "none" else _m_estimator(kind, float(self.cfg.smoother.robust_k))
+        gauss, robust, prior, pose2 = (gtsam.noiseModel.Gaussian.Covariance, gtsam.noiseModel.Robust.Create,
+                                       gtsam.PriorFactorPose2, gtsam.Pose2)
+        out = {}
+        for j, (i, xyh) in enumerate(zip(idx.tolist(), pose.tolist())):
+            nm = gauss(cov[j])
+            if kernel is not None:
+                nm = robust(kernel, nm)
+            out[i] = prior(i, pose2(*xyh), nm)
         return out
+
+    def cov_fusion(self, est: np.ndarray, rp: np.ndarray, min_resp: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The EM factors' arithmetic where each candidate has its own covariance: for
+        each frame whose responsibilities ``rp`` (N, K) sum to at least ``min_resp``, the
+        information-weighted fusion of its candidates with responsibility above 1e-6,
+        ``info = sum_k r_k p Lambda_k``, ``mean = info^-1 sum_k r_k p Lambda_k c_k`` (the
+        candidates' headings unwrapped around the estimate ``est``), and its covariance
+        ``info^-1`` rotated into the tangent space at the mean (symmetrised). Returns the
+        frames (M,), their poses (M, 3; heading wrapped) and covariances (M, 3, 3).
+        Every frame at once over (frames, K) arrays (an unused candidate contributes exact
+        zeros): the values of the per-frame loop it replaced to float rounding (test:
+        ``test_cov_fusion_equals_the_per_frame_loop``), ~10x less time on verified input."""
+        t, p = self.terms, self.terms.power
+        idx = np.nonzero(rp.sum(1) >= min_resp)[0]
+        if len(idx) == 0:
+            return idx, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        r = rp[idx]                                                      # (M, K)
+        use = r > 1e-6
+        e2 = est[idx, 2, None]
+        c = np.empty(r.shape + (3,))
+        c[..., :2] = t.pos_m[idx]
+        c[..., 2] = e2 + wrap_rad(t.heading_rad[idx] - e2)
+        lam = (r[..., None, None] * t.inv_cov[idx]) * p[idx, None, None, None]  # (M, K, 3, 3)
+        lam = np.where(use[..., None, None], lam, 0.0)                   # an unused candidate may be padding
+        c = np.where(use[..., None], c, 0.0)
+        info = lam.sum(1)
+        mean = np.linalg.solve(info, np.einsum("mkij,mkj->mi", lam, c)[..., None])[..., 0]
+        cs, sn = np.cos(mean[:, 2]), np.sin(mean[:, 2])
+        rot = np.zeros((len(idx), 3, 3))
+        rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = cs, -sn, sn, cs, 1.0
+        cov = np.swapaxes(rot, 1, 2) @ np.linalg.inv(info) @ rot
+        cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+        return idx, np.column_stack([mean[:, :2], wrap_rad(mean[:, 2])]), cov
 
     def motion_graph(self, est: np.ndarray | None = None, gate: bool = True) -> gtsam.NonlinearFactorGraph:
         """The between factors of the whole sequence (means from ``est``'s local speeds

@@ -320,8 +320,17 @@ class FrameTerms:
         dx = xy[:, 0, None] - self.pos_m[i, None, :, 0]
         dy = xy[:, 1, None] - self.pos_m[i, None, :, 1]
         dh = wrap_rad(heading[:, None] - self.heading_rad[i, None, :])
-        r = np.stack([dx, dy, dh], axis=-1)  # (P, K, 3)
-        q = np.einsum("pki,kij,pkj->pk", r, self.inv_cov[i], r)
+        # q = einsum("pki,kij,pkj->pk", r, inv_cov[i], r) for r = (dx, dy, dh), as its nine
+        # terms (r_a * A_ab) * r_b summed a-major: the order einsum sums them in, so the same
+        # values bit for bit (checked on the real data), at half its time on (P, K) arrays
+        d, a = (dx, dy, dh), self.inv_cov[i]
+        q = np.zeros_like(dx)
+        t = np.empty_like(dx)
+        for ia in range(3):
+            for ib in range(3):
+                np.multiply(d[ia], a[:, ia, ib], out=t)
+                t *= d[ib]
+                q += t
         return self.logw[i] + self.log_norm[i] - 0.5 * q
 
     def loglik(self, i: int, xy: np.ndarray, heading: np.ndarray, trig: np.ndarray | None = None) -> np.ndarray:
