@@ -18,7 +18,7 @@
    (:data:`RULE_POOLED_POS_M` and the two after it).
 
 usage: python evaluation/tracker_speed.py [--data DIR (default $CARTTRACK_DATA)] [--baseline DIR]
-       [--repeats 3] [--odometry] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
+       [--repeats 3] [--odometry] [--verify] [--lengths 10000,100000,250000] [--trackers pf,smoother,fixedlag,ukf]
        [--accuracy BEFORE.md AFTER.md] [--synthetic-accuracy BEFORE.md AFTER.md]
        [--lovo-run PREFIX [--code DIR]] [--lovo-compare BEFORE_PREFIX AFTER_PREFIX]
        [--out evaluation/results_tracker_speed.md]
@@ -81,6 +81,34 @@ def speed_odometry(ds, cache, meas):
     cat = [np.concatenate([getattr(o, f) for o in parts]) for f in
            ("dtheta_rad", "sigma_theta_rad", "dpos_m", "sigma_xy_m", "dir_rad", "sigma_dir_rad")]
     return replace(meas, odometry=Odometry(*cat, source=parts[0].source))
+
+
+def speed_verified(ds, cache, meas):
+    """The speed sequence ``meas`` with its candidates verified geometrically (as the
+    default ``carttrack run`` verifies them: :func:`carttrack.protocol.make_geometry`,
+    each video against its own references), in the order of ``benchmark.speed_sequence``
+    (videos 4 then 0): the candidates then carry their verification evidence, so the
+    trackers take their per-candidate covariance path (the default's), not the isotropic one."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from carttrack.localizers.registry import make_localizer
+    from carttrack.measurement import GeometricEvidence
+    from carttrack.protocol import make_geometry, reference_for
+    geo = make_geometry(cache)
+    parts = []
+    for v in [v for v in (4, 0) if v in ds.videos][:2]:
+        refs = reference_for(ds, v)
+        m = make_localizer("cnn", cache, k=10).fit(refs).localize(ds.video(v))
+        parts.append(geo.verify(m, ds.video(v), refs))
+    if sum(len(m) for m in parts) != len(meas):
+        raise RuntimeError(f"verified {sum(len(m) for m in parts)} frames for a speed sequence of {len(meas)}")
+    ev = GeometricEvidence(*[np.concatenate([getattr(m.evidence, f) for m in parts])
+                             for f in ("inliers", "verified", "refined", "refined_cov")])
+    cat = {f: np.concatenate([getattr(m, f) for m in parts]) for f in ("pos_m", "heading_rad", "score", "valid")}
+    return replace(meas, **cat, cov=None if parts[0].cov is None else np.concatenate([m.cov for m in parts]),
+                   ref_index=None, evidence=ev, source=parts[0].source)
 
 
 def output_rows(files: dict[str, Path], trackers) -> str:
@@ -342,6 +370,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip", default="", help="comma list of sections to skip: speed,long")
     ap.add_argument("--odometry", action="store_true",
                     help="speed sequence with each video's visual odometry (as the default `carttrack run`)")
+    ap.add_argument("--verify", action="store_true",
+                    help="speed sequence with its candidates verified (as the default `carttrack run`: the "
+                         "trackers' per-candidate covariance path)")
     ap.add_argument("--code", type=Path, default=ROOT, help="the checkout whose trackers the long-sequence runs and --lovo-run use")
     ap.add_argument("--out", type=Path, default=HERE / "results_tracker_speed.md")
     args = ap.parse_args(argv)
@@ -363,9 +394,15 @@ def main(argv=None) -> int:
         ds = load_dataset(args.data)
         cache = default_cache_dir()
         meas = speed_sequence(ds, cache, 10)
+        if args.verify:
+            meas = speed_verified(ds, cache, meas)
         if args.odometry:
             meas = speed_odometry(ds, cache, meas)
-        ctx = store_context("cnn", [ds.video(v) for v in ds.labelled_ids], cache, 10, 0)
+        geo = None
+        if args.verify:  # calibration pairs verified too (and with their odometry), as run's
+            from carttrack.protocol import make_geometry, make_odometry
+            geo = {"geometry": make_geometry(cache), "odometry": make_odometry(cache) if args.odometry else None}
+        ctx = store_context("cnn", [ds.video(v) for v in ds.labelled_ids], cache, 10, 0, **(geo or {}))
         with tempfile.TemporaryDirectory() as tmp:
             seq_file = Path(tmp) / "seq.pkl"
             seq_file.write_bytes(pickle.dumps((meas, ctx)))
@@ -376,7 +413,8 @@ def main(argv=None) -> int:
             same = output_rows(outputs, trackers) if len(roots) == 2 else ""
             prof = profile_rows(ROOT, seq_file, [t for t in ("pf", "smoother") if t in trackers])
         md += (f"## Speed on the {len(meas):,}-frame speed sequence (videos 4 then 0"
-               f"{', with their visual odometry' if args.odometry else ''}), measurements precomputed\n\n"
+               f"{', verified' if args.verify else ''}{', with their visual odometry' if args.odometry else ''}), "
+               "measurements precomputed\n\n"
                + (f"before: `{args.baseline}`; after: this checkout. " if args.baseline else "")
                + f"Median of {args.repeats} runs per checkout, the checkouts alternating "
                f"({time.perf_counter() - t0:.0f} s in all).\n\n" + table + "\n"

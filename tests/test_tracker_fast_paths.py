@@ -353,3 +353,60 @@ def test_cov_likelihood_equals_the_einsum_quadratic_form():
         ok = np.isfinite(ref)
         assert np.array_equal(ok, np.isfinite(got))
         np.testing.assert_allclose(got[ok], ref[ok], rtol=1e-13, atol=1e-10)
+
+
+def test_tracker_speed_verified_sequence_carries_the_evidence_in_order(monkeypatch):
+    """``tracker_speed.py --verify``: each video's candidates verified against the video's
+    references, joined in the speed sequence's order (4 then 0) with their evidence, so the
+    trackers take the per-candidate covariance path; a length that does not match is an error."""
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    import carttrack.localizers.registry as registry
+    import carttrack.protocol as protocol
+    from carttrack.measurement import GeometricEvidence
+    script = Path(__file__).resolve().parents[1] / "evaluation" / "tracker_speed.py"
+    spec = importlib.util.spec_from_file_location("tracker_speed", script)
+    ts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ts)
+    store = make_store()
+    sims = {v: simulate_measurements(simulate_trajectory(store, n, np.random.default_rng(v)), store,
+                                     np.random.default_rng(10 + v)) for v, n in {4: 3, 0: 2}.items()}
+    videos = {v: SimpleNamespace(video_id=v, n=len(m)) for v, m in sims.items()} | {1: SimpleNamespace(video_id=1)}
+    ds = SimpleNamespace(videos=videos, labelled_ids=[0, 1, 4], video=videos.__getitem__)
+    seen = []
+
+    class Loc:
+        def fit(self, refs):
+            self.refs = sorted(r.video_id for r in refs)
+            return self
+
+        def localize(self, video):
+            return sims[video.video_id]
+
+    class Geo:
+        def verify(self, m, video, refs):
+            seen.append((video.video_id, sorted(r.video_id for r in refs)))
+            n, k = m.valid.shape
+            ev = GeometricEvidence(np.full((n, k), video.video_id + 1), np.ones((n, k), bool), np.zeros(n, bool),
+                                   np.tile(np.eye(3), (n, 1, 1)))
+            return dataclasses.replace(m, evidence=ev)
+
+    monkeypatch.setattr(registry, "make_localizer", lambda name, cache, k=10: Loc())
+    monkeypatch.setattr(protocol, "make_geometry", lambda cache: Geo())
+    joined = dataclasses.replace(sims[4], names=sims[4].names + sims[0].names,
+                                 t_s=np.r_[sims[4].t_s, sims[0].t_s + 100.0],
+                                 pos_m=np.concatenate([sims[4].pos_m, sims[0].pos_m]),
+                                 heading_rad=np.concatenate([sims[4].heading_rad, sims[0].heading_rad]),
+                                 score=np.concatenate([sims[4].score, sims[0].score]),
+                                 valid=np.concatenate([sims[4].valid, sims[0].valid]))
+    out = ts.speed_verified(ds, None, joined)
+    assert seen == [(4, [0, 1]), (0, [1, 4])]
+    assert out.evidence.inliers[:, 0].tolist() == [5, 5, 5, 1, 1]
+    assert np.array_equal(out.pos_m, joined.pos_m) and np.array_equal(out.t_s, joined.t_s)
+    with pytest.raises(RuntimeError, match="verified 5 frames for a speed sequence of 4"):
+        ts.speed_verified(ds, None, dataclasses.replace(joined, names=joined.names[:4], t_s=joined.t_s[:4],
+                                                        pos_m=joined.pos_m[:4], heading_rad=joined.heading_rad[:4],
+                                                        score=joined.score[:4], valid=joined.valid[:4]))
