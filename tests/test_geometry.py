@@ -457,3 +457,40 @@ def test_verifier_root_sift_memo_is_bounded_and_exact(monkeypatch):
     assert list(v._root) == ["r2", "r3", "r4"]
     first = v._root_sift_ref("r3", descs["r3"])
     assert first is v._root_sift_ref("r3", descs["r3"]) and list(v._root) == ["r2", "r4", "r3"]
+
+
+def test_applied_verification_is_cached_and_read_back_exactly(tmp_path, monkeypatch, caplog):
+    """``Verifier.verify`` keeps its applied result (re-ranking, refined poses) on disk: a
+    second verifier reads it back array for array without applying again; other settings
+    are another entry; a damaged entry is recomputed with a warning."""
+    import carttrack.geometry.verification as ver_mod
+    cam = PinholeCamera(focal_px=TRUE_F)
+    pts, desc = world_points()
+    ref, rfs = synthetic_video(0, cam, pts, desc, n=50)
+    q, qfs = synthetic_video(2, cam, pts, desc, n=20, seed=5)
+    meas = _retrieval_measurements(q, ref, ref.pos_m, ref.heading_rad)
+    first = Verifier(VerifySection(), cam, tmp_path).verify(meas, qfs, rfs)
+    entries = sorted((tmp_path / "verification" / "applied").glob("*.npz"))
+    assert len(entries) == 1 and first.evidence.refined.any()
+    calls = []
+    real = ver_mod.apply_verification
+    monkeypatch.setattr(ver_mod, "apply_verification", lambda *a: calls.append(1) or real(*a))
+    again = Verifier(VerifySection(), cam, tmp_path).verify(meas, qfs, rfs)
+    assert calls == []
+    for f in ("pos_m", "heading_rad", "score", "valid", "ref_index"):
+        a, b = getattr(first, f), getattr(again, f)
+        assert a.dtype == b.dtype and np.array_equal(a, b), f
+    for f in ("inliers", "verified", "refined", "refined_cov"):
+        assert np.array_equal(getattr(first.evidence, f), getattr(again.evidence, f)), f
+    assert again.names == meas.names and again.source == first.source and again.cov is None
+    other = Verifier(VerifySection(cluster_radius_m=0.5), cam, tmp_path).verify(meas, qfs, rfs)
+    assert calls == [1] and len(list((tmp_path / "verification" / "applied").glob("*.npz"))) == 2
+    assert not np.array_equal(other.evidence.refined, first.evidence.refined) or \
+        not np.array_equal(other.pos_m, first.pos_m)
+    raw = entries[0].read_bytes()
+    entries[0].write_bytes(raw[:len(raw) // 2])
+    with caplog.at_level("WARNING", logger="carttrack.geometry.verification"):
+        mended = Verifier(VerifySection(), cam, tmp_path).verify(meas, qfs, rfs)
+    assert calls == [1, 1] and "unreadable applied-verification cache" in caplog.text
+    assert np.array_equal(mended.pos_m, first.pos_m)
+    assert entries[0].read_bytes() == raw  # written again, whole

@@ -42,7 +42,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..angles import circular_mean_rad, wrap_rad
-from ..cache import atomic_save_npz, load_npz, stable_hash
+from ..cache import arrays_sha256, atomic_save_npz, load_npz, stable_hash
 from ..config import VerifySection
 from ..measurement import GeometricEvidence, Measurements
 from .camera import PinholeCamera, raw_bearing_rad, raw_yaw_rad
@@ -464,9 +464,76 @@ class Verifier:
 
     def verify(self, meas: Measurements, query: LocalFeatureSet,
                refs: LocalFeatureSet | LocalFeatureSets) -> Measurements:
-        """The verified measurements (see :mod:`carttrack.measurement`)."""
+        """The verified measurements (see :mod:`carttrack.measurement`): the pair table
+        (:meth:`pair_table`) applied by :func:`apply_verification`, the result cached too
+        (:meth:`applied`)."""
         tab = self.pair_table(meas, query, refs)
-        return apply_verification(meas, tab, self.camera, self.cfg)
+        return self.applied(meas, tab)
+
+    def applied(self, meas: Measurements, tab: PairTable) -> Measurements:
+        """:func:`apply_verification` of ``meas`` and its pair table, kept on disk under
+        ``CACHE/verification/applied/<key>.npz`` (atomic, checksummed) and read back on a
+        later call: the per-frame re-ranking and pose refinement cost ~0.2 ms a frame
+        (~1.4 s for a run's 7,124 calibration-pair frames, whose tables are cached). The
+        key hashes everything the function reads: the candidates (poses, scores, validity,
+        reference indices), the pair table, the camera, the verification settings and the
+        code (:data:`APPLIED_SOURCES`). A damaged or mismatched entry is recomputed (logged)."""
+        path = None
+        if self.cache_dir is not None:
+            arrays = {"pos_m": meas.pos_m, "heading_rad": meas.heading_rad, "score": meas.score,
+                      "valid": meas.valid, "ref_index": meas.ref_index,
+                      **{f"tab_{f}": getattr(tab, f) for f in PairTable.FIELDS}}
+            key = stable_hash({"a": arrays_sha256(arrays), "camera": asdict(self.camera), "cfg": asdict(self.cfg),
+                               "code": _applied_source_hash(), "v": 1})
+            path = self.cache_dir / "verification" / "applied" / f"{key}.npz"
+            if path.is_file():
+                got = _read_applied(path, meas)
+                if got is not None:
+                    return got
+                log.warning("unreadable applied-verification cache %s: recomputing", path)
+        out = apply_verification(meas, tab, self.camera, self.cfg)
+        if path is not None:
+            ev = out.evidence
+            atomic_save_npz(path, pos_m=out.pos_m, heading_rad=out.heading_rad, score=out.score, valid=out.valid,
+                            ref_index=out.ref_index, inliers=ev.inliers, verified=ev.verified, refined=ev.refined,
+                            refined_cov=ev.refined_cov)
+        return out
+
+
+APPLIED_SOURCES = ("verification.py", "camera.py", "../angles.py", "../measurement.py")
+_APPLIED_HASH: list[str] = []
+
+
+def _applied_source_hash() -> str:
+    """sha1 of the code :func:`apply_verification` runs (:data:`APPLIED_SOURCES`), so a
+    change of it never reads an older result."""
+    if not _APPLIED_HASH:
+        import hashlib
+        h = hashlib.sha1()
+        here = Path(__file__).resolve().parent
+        for name in APPLIED_SOURCES:
+            h.update(name.encode())
+            h.update((here / name).read_bytes())
+        _APPLIED_HASH.append(h.hexdigest()[:16])
+    return _APPLIED_HASH[0]
+
+
+def _read_applied(path: Path, meas: Measurements) -> Measurements | None:
+    """The verified measurements of ``meas`` from an applied-verification entry; None
+    when it is damaged or does not fit ``meas`` (N frames, K + 1 candidates)."""
+    try:
+        z = load_npz(path, require_checksum=True)
+        n, k1 = len(meas), meas.k + 1
+        shapes = {"pos_m": (n, k1, 2), "heading_rad": (n, k1), "score": (n, k1), "valid": (n, k1),
+                  "ref_index": (n, k1), "inliers": (n, k1), "verified": (n, k1), "refined": (n,),
+                  "refined_cov": (n, 3, 3)}
+        if any(z[f].shape != shp for f, shp in shapes.items()):
+            return None
+        ev = GeometricEvidence(z["inliers"], z["verified"], z["refined"], z["refined_cov"])
+        return Measurements(meas.names, meas.t_s, z["pos_m"], z["heading_rad"], z["score"], z["valid"], None,
+                            z["ref_index"], meas.source + "/verified", ev, meas.odometry)
+    except (OSError, ValueError, KeyError):  # CorruptCacheEntry is a ValueError
+        return None
 
 
 def apply_verification(meas: Measurements, tab: PairTable, camera: PinholeCamera, cfg: VerifySection) -> Measurements:
