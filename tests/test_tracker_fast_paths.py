@@ -333,6 +333,14 @@ def test_cov_fusion_equals_the_per_frame_loop():
     for j in (0, len(idx2) - 1):
         f = out[int(idx2[j])].prior()
         np.testing.assert_allclose([f.x(), f.y(), f.theta()], pose2[j], atol=1e-12)
+    import carttrack.trackers.factor_graph as fg
+    blocks = fg.FUSION_BLOCK
+    try:
+        fg.FUSION_BLOCK = 7  # blocks of frames: each frame's arithmetic is its own
+        small = fac.cov_fusion(est, rp, 0.02)
+    finally:
+        fg.FUSION_BLOCK = blocks
+    assert np.array_equal(small[0], idx) and same_bits(small[1], pose) and same_bits(small[2], cov)
     empty = fac.cov_fusion(est, np.zeros((n, k)), 0.02)
     assert empty[0].shape == (0,) and empty[1].shape == (0, 3) and empty[2].shape == (0, 3, 3)
 

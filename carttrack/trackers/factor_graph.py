@@ -23,6 +23,7 @@ WEAK_PRIOR_SIGMA = np.array([30.0, 30.0, math.pi])  # keeps frames without any u
 # deep, and ~90,000 frames overflow an 8 MB stack (a segfault). Longer sequences use the
 # nested-dissection order of :func:`elimination_ordering` (log2 N levels, same solution).
 CHAIN_ORDER_MAX_FRAMES = 10_000
+FUSION_BLOCK = 4096  # frames per block of _Factors.cov_fusion (~3 MB of (frames, K, 3, 3) arrays at K = 10)
 
 
 def velocity_key(i: int) -> int:
@@ -343,13 +344,21 @@ class _Factors:
         candidates' headings unwrapped around the estimate ``est``), and its covariance
         ``info^-1`` rotated into the tangent space at the mean (symmetrised). Returns the
         frames (M,), their poses (M, 3; heading wrapped) and covariances (M, 3, 3).
-        Every frame at once over (frames, K) arrays (an unused candidate contributes exact
-        zeros): the values of the per-frame loop it replaced to float rounding (test:
-        ``test_cov_fusion_equals_the_per_frame_loop``), ~10x less time on verified input."""
-        t, p = self.terms, self.terms.power
+        The frames go through in blocks of :data:`FUSION_BLOCK` (bounded memory on any
+        length), each block's frames at once over (frames, K) arrays (an unused candidate
+        contributes exact zeros): the values of the per-frame loop it replaced to float
+        rounding (test: ``test_cov_fusion_equals_the_per_frame_loop``; bit for bit on the real
+        data), at 0.26 s instead of 3.8 s for the rounds of ``run 4`` (cProfile,
+        ``evaluation/results_tracker_speed.md``)."""
         idx = np.nonzero(rp.sum(1) >= min_resp)[0]
         if len(idx) == 0:
             return idx, np.zeros((0, 3)), np.zeros((0, 3, 3))
+        parts = [self._fuse(est, rp, idx[s:s + FUSION_BLOCK]) for s in range(0, len(idx), FUSION_BLOCK)]
+        return idx, np.concatenate([q for q, _ in parts]), np.concatenate([c for _, c in parts])
+
+    def _fuse(self, est: np.ndarray, rp: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`cov_fusion` of the frames ``idx`` (poses, covariances)."""
+        t, p = self.terms, self.terms.power
         r = rp[idx]                                                      # (M, K)
         use = r > 1e-6
         e2 = est[idx, 2, None]
@@ -366,7 +375,7 @@ class _Factors:
         rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1], rot[:, 2, 2] = cs, -sn, sn, cs, 1.0
         cov = np.swapaxes(rot, 1, 2) @ np.linalg.inv(info) @ rot
         cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
-        return idx, np.column_stack([mean[:, :2], wrap_rad(mean[:, 2])]), cov
+        return np.column_stack([mean[:, :2], wrap_rad(mean[:, 2])]), cov
 
     def motion_graph(self, est: np.ndarray | None = None, gate: bool = True) -> gtsam.NonlinearFactorGraph:
         """The between factors of the whole sequence (means from ``est``'s local speeds
