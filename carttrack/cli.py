@@ -85,7 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli_maps.add_run_options(p)  # storemap (issue 14): --map, --frames, --every, --format
     p.add_argument("--cnn-precision", choices=("float32", "int8"), default="float32",
                    help="int8: localizer cnn's network quantized to int8, calibrated on frames of the reference "
-                        "videos (~1.8x less CPU; accuracy in evaluation/results_speed.md; own feature cache)")
+                        "videos (~1.8x less CPU; accuracy in evaluation/results_speed.md; own feature cache); "
+                        "on x86 CPUs without VNNI ONNX Runtime's int8 kernels saturate and the model is rejected")
     _verify_args(p)
     cli_maps.add_covariance_arg(p)
     _common(p)

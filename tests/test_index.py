@@ -120,7 +120,10 @@ def test_localizer_index_option(tmp_path, tiny_dataset):
     comp = RetrievalLocalizer(store, k=3, index="pca16-f16").fit(refs)
     assert type(exact.index) is RetrievalIndex and isinstance(comp.index, CompactIndex)
     me, mc = exact.localize(ds.video(0)), comp.localize(ds.video(0))
-    np.testing.assert_array_equal(me.ref_index[:, 0], mc.ref_index[:, 0])
+    # videos 1 and 2 repeat the same image at each frame (tiny_dataset): the two indexes may break
+    # that exact tie apart (by the last bit of a product), so they must agree on the frame, not the video
+    n1 = len(refs[0])
+    np.testing.assert_array_equal(me.ref_index[:, 0] % n1, mc.ref_index[:, 0] % n1)
     assert mc.source == me.source + "/pca16-f16+rescore10"
     assert RetrievalLocalizer(store, k=3, index="pca16-f16", rescore=0).source == me.source + "/pca16-f16"
     with pytest.raises(ValueError, match="unknown index"):

@@ -10,6 +10,24 @@ from carttrack.features import EfficientNetLite0, FeatureStore
 from carttrack.quantize import QuantizationError, calibration_sample, quantize_model, quantized_ops
 
 
+def _cpu_lacks_vnni() -> bool:
+    """An x86 CPU without VNNI (AVX2 only, e.g. some AMD EPYC VMs): ONNX Runtime's uint8 x int8
+    kernels saturate their 16-bit sums there (its documented limitation), and the quantized
+    EfficientNet-Lite0 falls below carttrack's gate (least cosine 0.95 to the float model on
+    the calibration images: 0.88 on the tiny set, 0.92 on EgoCart frames on such a VM), so
+    ``--cnn-precision int8`` stops there with a one-line ModelExportError."""
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return " avx2" in flags and not any(f in flags for f in ("avx512_vnni", "avx_vnni", "amx_int8"))
+
+
+NO_VNNI = pytest.mark.skipif(_cpu_lacks_vnni(), reason="skipped: this CPU has no VNNI, where ONNX Runtime's "
+                             "uint8 x int8 kernels saturate and carttrack rejects the int8 EfficientNet-Lite0 "
+                             "(least cosine to float32 < 0.95; see _cpu_lacks_vnni)")
+
+
 def _tiny_model() -> bytes:
     """A small seeded conv net (uint8 NHWC in, pooled features out), like the extractor's graph."""
     import torch
@@ -97,6 +115,7 @@ def test_int8_features_have_their_own_key(tmp_path, tiny_dataset):
         EfficientNetLite0(calibration=v.image_paths[:4])  # accepted and ignored otherwise
 
 
+@NO_VNNI
 def test_int8_extractor_end_to_end(tmp_path, tiny_dataset, monkeypatch):
     """The real EfficientNet-Lite0 quantized once into the cache (atomically), then
     loaded from it; its descriptors close to the float ones."""
@@ -118,6 +137,7 @@ def test_int8_extractor_end_to_end(tmp_path, tiny_dataset, monkeypatch):
     np.testing.assert_array_equal(again.extract(v.image_paths[:6], v.names[:6]), a)
 
 
+@NO_VNNI
 def test_run_video_int8_reaches_query_and_calibration_pairs(tmp_path, tiny_dataset):
     """``run_video(cnn_precision="int8")``: the query and every calibration pair on the
     int8 features (calibrated on the reference videos' frames); only for localizer cnn."""

@@ -129,7 +129,8 @@ def test_npz_member_memmap_and_mapped_store_features(tmp_path, tiny_dataset):
     exact = RetrievalLocalizer(store, k=3, index="exact").fit(refs).localize(ds.video(0))
     got = loc.localize(ds.video(0))  # ties (the tiny set repeats images) may swap: compare the scores
     np.testing.assert_allclose(got.score, exact.score, atol=1e-6)
-    np.testing.assert_array_equal(got.ref_index[:, 0], exact.ref_index[:, 0])
+    n1 = len(refs[0])  # videos 1 and 2 repeat each frame's image: the tie may go either way, the frame may not
+    np.testing.assert_array_equal(got.ref_index[:, 0] % n1, exact.ref_index[:, 0] % n1)
     # no cache: the rows stay in memory, same result
     mem = RetrievalLocalizer(FeatureStore(FakeExtractor(), None), k=3, index="sq4").fit(refs)
     assert not mem.index.exact_rows.mapped

@@ -73,12 +73,26 @@ class RetrievalIndex:
 
     def top_k(self, query: np.ndarray, k: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
         """Indices (N, k) and similarities (N, k) of the k most similar references, best
-        first (the best ``rescore_n`` re-scored exactly first, when the index can)."""
+        first (the best ``rescore_n`` re-scored exactly first, when the index can).
+
+        Chunks of ``chunk`` queries run side by side on :data:`TOP_K_THREADS` threads
+        (BLAS, faiss and numpy's partition release the GIL), each product on one BLAS
+        thread: a chunk's result is then the same whatever the machine's thread settings
+        (OpenBLAS's threaded ``sgemm`` rounds differently from its one-thread kernel on some
+        CPUs, so near-ties at the candidate cut could swap with the core count: a Ray
+        worker on one thread and a process on two gave other trajectories)."""
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        from threadpoolctl import threadpool_limits
         k = min(k, len(self))
         kk = min(max(k, self.rescore_n), len(self))
         idx = np.empty((len(query), k), np.int64)
         sim = np.empty((len(query), k), np.float32)
-        for s in range(0, len(query), chunk):
+        starts = list(range(0, len(query), chunk))
+        n_threads = max(1, min(TOP_K_THREADS, os.cpu_count() or 1, len(starts)))
+
+        def one(s: int) -> None:
             q = np.asarray(query[s:s + chunk], np.float32)
             S = self.similarity(q)
             part = np.argpartition(-S, kk - 1, axis=1)[:, :kk] if kk < S.shape[1] else \
@@ -87,6 +101,14 @@ class RetrievalIndex:
             order = np.argsort(-ps, axis=1, kind="stable")[:, :k]
             idx[s:s + chunk] = np.take_along_axis(part, order, 1)
             sim[s:s + chunk] = np.take_along_axis(ps, order, 1)
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            if n_threads == 1:
+                for s in starts:
+                    one(s)
+            else:
+                with ThreadPoolExecutor(n_threads) as pool:
+                    list(pool.map(one, starts))  # each chunk writes its own rows; errors re-raised here
         return idx, sim
 
     def measurements(self, names, t_s, idx, sim, source) -> Measurements:
@@ -94,6 +116,7 @@ class RetrievalIndex:
                             sim.astype(float), np.ones(idx.shape, bool), None, idx, source)
 
 
+TOP_K_THREADS = 2  # query chunks searched side by side by RetrievalIndex.top_k (same result as one)
 DEFAULT_INDEX = "sq6"  # 6-bit scalar quantization (faiss): measured in evaluation/results_speed.md
 DEFAULT_RESCORE = 10  # candidates re-scored exactly when the exact rows are at hand (results_speed.md)
 
@@ -408,10 +431,12 @@ def temporal_constraint(index: RetrievalIndex, query: np.ndarray, names, t_s, ra
         order = np.argsort(-ex, kind="stable")[:k]
         return top[order], ex[order]
 
+    from threadpoolctl import threadpool_limits
     everything = np.arange(len(index))
     for s in range(0, n, 512):
         q = np.asarray(query[s:s + 512], np.float32)
-        S = index.similarity(q)
+        with threadpool_limits(limits=1, user_api="blas"):  # the same products whatever the cores (see top_k)
+            S = index.similarity(q)
         for j in range(len(S)):
             i = s + j
             row = S[j]
