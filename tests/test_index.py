@@ -130,3 +130,29 @@ def test_localizer_index_option(tmp_path, tiny_dataset):
         make_localizer("cnn", tmp_path, index="pca-big")
     with pytest.raises(ValueError, match="only the options"):
         make_localizer("cnn", tmp_path, colour="red")
+
+
+@pytest.mark.parametrize("spec", ["exact", "sq6", "pca16-f16"])
+def test_top_k_is_the_same_whatever_the_threads_and_chunks(spec, monkeypatch):
+    """RetrievalIndex.top_k gives the same candidates and scores on one thread or two: each
+    chunk's products run on one BLAS thread (a threaded sgemm may round otherwise, and
+    near-ties at the cut would then follow the core count)."""
+    import carttrack.localizers.retrieval as retrieval
+    rng = np.random.default_rng(7)
+    ref = rng.normal(size=(3000, 64)).astype(np.float32)
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    q = (ref[rng.integers(0, 3000, 700)] + 0.3 * rng.normal(size=(700, 64))).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    exact = RetrievalIndex(ref, rng.normal(size=(3000, 2)), rng.uniform(-3, 3, 3000), [f"r{i}" for i in range(3000)],
+                           np.zeros(3000, int))
+    index = exact if spec == "exact" else CompactIndex.from_exact(exact, IndexSpec(spec)).with_exact(
+        retrieval.ExactRows([ref]))
+    for chunk in (512, 97):  # (a chunk's size may move a product's last bit: it is fixed per call)
+        monkeypatch.setattr(retrieval, "TOP_K_THREADS", 1)
+        one = index.top_k(q, 10, chunk=chunk)
+        monkeypatch.setattr(retrieval, "TOP_K_THREADS", 2)
+        two = index.top_k(q, 10, chunk=chunk)
+        assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1]), chunk
+    if spec != "pca16-f16":  # (16 of 64 random dimensions keep little)
+        best = np.argsort(-(q @ ref.T), axis=1, kind="stable")[:, 0]
+        assert np.mean(one[0][:, 0] == best) > 0.95  # and it is a search

@@ -71,7 +71,7 @@ class RetrievalIndex:
         index similarities are ``sim``; this index's scores are exact already."""
         return sim
 
-    def top_k(self, query: np.ndarray, k: int, chunk: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    def top_k(self, query: np.ndarray, k: int, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
         """Indices (N, k) and similarities (N, k) of the k most similar references, best
         first (the best ``rescore_n`` re-scored exactly first, when the index can).
 
@@ -80,7 +80,12 @@ class RetrievalIndex:
         thread: a chunk's result is then the same whatever the machine's thread settings
         (OpenBLAS's threaded ``sgemm`` rounds differently from its one-thread kernel on some
         CPUs, so near-ties at the candidate cut could swap with the core count: a Ray
-        worker on one thread and a process on two gave other trajectories)."""
+        worker on one thread and a process on two gave other trajectories). Chunks of 512:
+        two in flight hold what one chunk of 1,024 held (each (512, M) similarity, its
+        negation and its partition indices); the same candidates and scores as chunks of
+        1,024 on the 10,259 EgoCart frames with the default index (its scores are the exact
+        re-scores). The exact index's scores may move in the last bit with the chunk size
+        (the one-thread sgemm too blocks by rows), so the chunk is fixed, not the cores' choice."""
         import os
         from concurrent.futures import ThreadPoolExecutor
 
