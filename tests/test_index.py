@@ -133,7 +133,7 @@ def test_localizer_index_option(tmp_path, tiny_dataset):
 
 
 @pytest.mark.parametrize("spec", ["exact", "sq6", "pca16-f16"])
-def test_top_k_is_the_same_whatever_the_threads_and_chunks(spec, monkeypatch):
+def test_top_k_is_the_same_whatever_the_threads(spec, monkeypatch):
     """RetrievalIndex.top_k gives the same candidates and scores on one thread or two: each
     chunk's products run on one BLAS thread (a threaded sgemm may round otherwise, and
     near-ties at the cut would then follow the core count)."""
