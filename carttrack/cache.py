@@ -366,6 +366,25 @@ def warn_once(key: str, message: str, *args) -> None:
         log.warning(message, *args)
 
 
+_CODE_DIGESTS: dict[tuple[str, ...], str] = {}
+
+
+def code_digest(*files) -> str:
+    """Short sha1 of source files (their paths below the package and their bytes, in the
+    order given), memoised per process: the part of a cache key that makes changed code
+    never read an older result back."""
+    key = tuple(str(Path(f).resolve()) for f in files)
+    got = _CODE_DIGESTS.get(key)
+    if got is None:
+        root = Path(__file__).resolve().parent
+        h = hashlib.sha1()
+        for f in key:
+            h.update(str(Path(f).relative_to(root)).encode())
+            h.update(Path(f).read_bytes())
+        got = _CODE_DIGESTS[key] = h.hexdigest()[:16]
+    return got
+
+
 def stable_hash(obj) -> str:
     """Short sha256 of a JSON-serialisable object (sorted keys)."""
     s = json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)

@@ -64,6 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from .angles import angle_diff_rad
+from .cache import code_digest
 from .measurement import Trajectory
 
 log = logging.getLogger(__name__)
@@ -562,22 +563,13 @@ def fit_from_runs(runs: list[tuple], levels=FIT_LEVELS) -> CovarianceCalibration
 
 _CACHE: "OrderedDict[str, CovarianceCalibration]" = OrderedDict()
 _CACHE_SIZE = 64
-_SOURCE_HASH: list[str] = []
-
-
 SOURCES = ("trackers/*.py", "measurement.py", "odometry.py", "config.py", "angles.py", "uncertainty.py")
 
 
 def _source_hash() -> str:
-    """sha1 of the sources a fit depends on (the trackers' code, :data:`SOURCES`)."""
-    if not _SOURCE_HASH:
-        h = hashlib.sha1()
-        root = Path(__file__).resolve().parent
-        for p in sorted(q for pat in SOURCES for q in root.glob(pat)):
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-        _SOURCE_HASH.append(h.hexdigest()[:16])
-    return _SOURCE_HASH[0]
+    """Digest of the sources a fit depends on (the trackers' code, :data:`SOURCES`)."""
+    root = Path(__file__).resolve().parent
+    return code_digest(*sorted(q for pat in SOURCES for q in root.glob(pat)))
 
 
 def _context_key(tracker: str, context, levels) -> str:

@@ -494,3 +494,23 @@ def test_applied_verification_is_cached_and_read_back_exactly(tmp_path, monkeypa
     assert calls == [1, 1] and "unreadable applied-verification cache" in caplog.text
     assert np.array_equal(mended.pos_m, first.pos_m)
     assert entries[0].read_bytes() == raw  # written again, whole
+
+
+def test_code_digest_names_the_files_and_their_bytes():
+    """``cache.code_digest``: the key part that makes changed code never read older results
+    (verification's applied cache, the odometry, the trackers' fits, the covariance fits)."""
+    from pathlib import Path
+
+    import carttrack.geometry.camera as camera_mod
+    import carttrack.geometry.verification as ver_mod
+    from carttrack.cache import code_digest
+    a, b = Path(ver_mod.__file__), Path(camera_mod.__file__)
+    d = code_digest(a, b)
+    assert len(d) == 16 and d == code_digest(a, b) and d != code_digest(b, a) and d != code_digest(a)
+    import hashlib
+    root = Path(ver_mod.__file__).resolve().parents[1]
+    h = hashlib.sha1()
+    for f in (a, b):
+        h.update(str(f.resolve().relative_to(root)).encode())
+        h.update(f.read_bytes())
+    assert d == h.hexdigest()[:16]

@@ -31,7 +31,8 @@ from ..cache import atomic_write_text, stable_hash
 from ..config import CameraSection, VerifySection
 from .camera import PinholeCamera
 from .local_features import LocalFeatureStore
-from .verification import one_blas_thread, ratio_matches, root_sift, two_view
+from ..threads import one_blas_thread
+from .verification import ratio_matches, root_sift, two_view
 
 log = logging.getLogger(__name__)
 

@@ -64,7 +64,6 @@ camera and the reference set; written atomically).
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import logging
 import math
@@ -77,16 +76,16 @@ from pathlib import Path
 import numpy as np
 
 from ..angles import wrap_rad
-from ..cache import atomic_save_npz, atomic_write_text, load_npz, stable_hash
+from ..cache import atomic_save_npz, atomic_write_text, code_digest, load_npz, stable_hash
 from ..config import OdometryConfig, VerifySection, load_config
 from ..odometry import Odometry
 from .calibrate import calibrate_camera
 from .camera import PinholeCamera
 from .floor import floor_displacement, trimmed_height
 from .local_features import LocalFeatureSet, LocalFeatureStore, SiftExtractor
-from .verification import (FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, YAW_TOO_LARGE, one_blas_thread,
-                           ratio_matches,
-                           root_sift, two_view)
+from ..threads import one_blas_thread
+from .verification import FEW_MATCHES, NO_PARALLAX, OK, RANSAC_FAILED, STATIC, YAW_TOO_LARGE, ratio_matches, root_sift, \
+    two_view
 
 log = logging.getLogger(__name__)
 
@@ -244,10 +243,7 @@ def _code_digest() -> str:
     floor plane, the camera and the local features): changed code never reads older
     steps back."""
     from . import camera, floor, local_features, verification
-    h = hashlib.sha256()
-    for mod in (__file__, camera.__file__, floor.__file__, local_features.__file__, verification.__file__):
-        h.update(Path(mod).read_bytes())
-    return h.hexdigest()[:16]
+    return code_digest(__file__, camera.__file__, floor.__file__, local_features.__file__, verification.__file__)
 
 
 def _read_steps(path: Path | None) -> OdometrySteps | None:

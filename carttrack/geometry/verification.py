@@ -39,11 +39,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from ..angles import circular_mean_rad, wrap_rad
-from ..cache import arrays_sha256, atomic_save_npz, load_npz, stable_hash
+from ..cache import arrays_sha256, atomic_save_npz, code_digest, load_npz, stable_hash
 from ..config import VerifySection
+from ..threads import one_blas_thread
 from ..measurement import GeometricEvidence, Measurements
 from .camera import PinholeCamera, raw_bearing_rad, raw_yaw_rad
 from .local_features import LocalFeatureSet, LocalFeatureSets
@@ -74,14 +74,6 @@ class PairGeometry:
     @classmethod
     def failed(cls, matches: int, status: int) -> "PairGeometry":
         return cls(int(matches), 0, 0.0, 0.0, False, False, status)
-
-
-def one_blas_thread():
-    """A context in which numpy's BLAS runs on one thread. The descriptor products of
-    matching (a few hundred rows each) gain nothing from BLAS threads and lose up to 30x
-    when the cores are busy (threads spin and wait on each other). Results are the same
-    (tests/test_geometry.py checks it)."""
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def root_sift(desc: np.ndarray) -> np.ndarray:
@@ -501,21 +493,12 @@ class Verifier:
 
 
 APPLIED_SOURCES = ("verification.py", "camera.py", "../angles.py", "../measurement.py")
-_APPLIED_HASH: list[str] = []
 
 
 def _applied_source_hash() -> str:
-    """sha1 of the code :func:`apply_verification` runs (:data:`APPLIED_SOURCES`), so a
-    change of it never reads an older result."""
-    if not _APPLIED_HASH:
-        import hashlib
-        h = hashlib.sha1()
-        here = Path(__file__).resolve().parent
-        for name in APPLIED_SOURCES:
-            h.update(name.encode())
-            h.update((here / name).read_bytes())
-        _APPLIED_HASH.append(h.hexdigest()[:16])
-    return _APPLIED_HASH[0]
+    """Digest of the code :func:`apply_verification` runs (:data:`APPLIED_SOURCES`)."""
+    here = Path(__file__).resolve().parent
+    return code_digest(*(here / name for name in APPLIED_SOURCES))
 
 
 def _read_applied(path: Path, meas: Measurements) -> Measurements | None:

@@ -26,6 +26,7 @@ import numpy as np
 from ..data import Video
 from ..features import FeatureStore
 from ..measurement import Measurements
+from ..threads import one_blas_thread
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +89,6 @@ class RetrievalIndex:
         (the one-thread sgemm too blocks by rows), so the chunk is fixed, not the cores' choice."""
         import os
         from concurrent.futures import ThreadPoolExecutor
-
-        from threadpoolctl import threadpool_limits
         k = min(k, len(self))
         kk = min(max(k, self.rescore_n), len(self))
         idx = np.empty((len(query), k), np.int64)
@@ -107,7 +106,7 @@ class RetrievalIndex:
             idx[s:s + chunk] = np.take_along_axis(part, order, 1)
             sim[s:s + chunk] = np.take_along_axis(ps, order, 1)
 
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             if n_threads == 1:
                 for s in starts:
                     one(s)
@@ -436,11 +435,10 @@ def temporal_constraint(index: RetrievalIndex, query: np.ndarray, names, t_s, ra
         order = np.argsort(-ex, kind="stable")[:k]
         return top[order], ex[order]
 
-    from threadpoolctl import threadpool_limits
     everything = np.arange(len(index))
     for s in range(0, n, 512):
         q = np.asarray(query[s:s + 512], np.float32)
-        with threadpool_limits(limits=1, user_api="blas"):  # the same products whatever the cores (see top_k)
+        with one_blas_thread():  # the same products whatever the cores (see top_k)
             S = index.similarity(q)
         for j in range(len(S)):
             i = s + j

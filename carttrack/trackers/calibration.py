@@ -29,7 +29,6 @@ tracking choice, not a per-frame property) are not fitted.
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import logging
@@ -40,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..angles import wrap_rad
-from ..cache import atomic_write_text, stable_hash
+from ..cache import atomic_write_text, code_digest, stable_hash
 from ..config import MeasurementConfig
 from ..measurement import Measurements
 from . import measurement_models
@@ -212,14 +211,10 @@ def fit_measurement_model(pairs: list[tuple[Measurements, object]], cfg: Measure
     return model
 
 
-@functools.lru_cache(maxsize=1)
 def _code_digest() -> str:
     """Digest of the fitting code (this module and the model's): a changed fit or model
     never reads an older fit back."""
-    h = hashlib.sha256()
-    for mod in (__file__, measurement_models.__file__):
-        h.update(Path(mod).read_bytes())
-    return h.hexdigest()[:16]
+    return code_digest(__file__, measurement_models.__file__)
 
 
 def _fit_path(cache_dir: Path | None, key: str) -> Path | None:
